@@ -1,0 +1,35 @@
+# The two commands of the README:
+#   make serve   set up, then start `rig serve` on the simulated rig (dashboard at http://127.0.0.1:8000)
+#   make test    set up (Python packages, Debian chromium and hdf5-tools), then run ruff and the whole test suite
+VENV ?= .venv
+PYTHON ?= python3
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: setup system-deps serve test lint bench
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --upgrade pip
+	$(VENV)/bin/pip install --quiet -e '.[dev]'
+	touch $@
+
+# Test-only system packages: headless Chromium for the browser test, h5dump for the crash-safety test.
+system-deps:
+	@if ! command -v chromium >/dev/null || ! command -v h5dump >/dev/null; then \
+		$(SUDO) apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium hdf5-tools >/dev/null; \
+	fi
+
+serve: setup
+	$(VENV)/bin/rig serve
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: setup system-deps lint
+	$(VENV)/bin/pytest
+
+bench: setup
+	for b in bench/*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done

@@ -1,0 +1,11 @@
+"""`rig runs`: placeholder until its issue lands."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the `runs` subcommand (not yet implemented)."""
+    p = sub.add_parser("runs", help="(not implemented yet)")
+    p.set_defaults(func=lambda args: print("rig runs: not implemented yet") or 2)

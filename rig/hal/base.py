@@ -1,0 +1,188 @@
+"""The backend contract: what every rig backend (simulated or serial DAQ) provides.
+
+Lifecycle (as in ros2_control)::
+
+    CLOSED --open()--> OPEN --arm()--> ARMED --disarm()--> OPEN --close()--> CLOSED
+                          \\______________ any fault ______________/
+                                           v
+                                        FAULTED (0 V, latched) --reset()--> OPEN
+
+A fault drops the backend to 0 V and disarmed, and stays latched until
+:meth:`Backend.reset`. Commands are accepted only while ARMED.
+
+Timing: a device-clocked backend (the serial DAQ) streams one :class:`Sample`
+per period; the host answers each with a :class:`Command` that names the
+sample's sequence number. A host-clocked backend (the simulator, paced or
+stepped) produces a sample when asked.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+
+class BackendState(enum.Enum):
+    """Lifecycle state of a backend."""
+
+    CLOSED = "closed"
+    OPEN = "open"
+    ARMED = "armed"
+    FAULTED = "faulted"
+
+
+class SampleFlags(enum.IntFlag):
+    """Status bits carried by every sample (same bit values as the wire protocol)."""
+
+    NONE = 0
+    ARMED = 1 << 0
+    WATCHDOG_TRIPPED = 1 << 1
+    FAULT = 1 << 2
+    SATURATED = 1 << 3
+    LIMIT_SWITCH = 1 << 4
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One reading of the rig.
+
+    Attributes:
+        seq: sample sequence number (uint32 on the wire, wraps).
+        device_time_s: the device's clock at the sample, s.
+        counts: raw encoder counts (active cart, passive cart).
+        flags: status bits, :class:`SampleFlags`.
+        applied_voltage: the voltage the device is applying, V (as it reports it).
+    """
+
+    seq: int
+    device_time_s: float
+    counts: tuple[int, int]
+    flags: SampleFlags = SampleFlags.NONE
+    applied_voltage: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A voltage to apply, V, answering sample ``seq``."""
+
+    voltage: float
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceInfo:
+    """What the device says about itself.
+
+    Attributes:
+        firmware: firmware or backend version string.
+        rate_hz: sample rate, Hz.
+        counts_per_m: encoder counts per metre of cart travel.
+        voltage_range: (min, max) output voltage, V.
+        protocol_version: wire protocol version (0 for in-process backends).
+        name: a human-readable backend name.
+    """
+
+    firmware: str
+    rate_hz: float
+    counts_per_m: float
+    voltage_range: tuple[float, float]
+    protocol_version: int = 0
+    name: str = ""
+
+
+@dataclass
+class LinkCounters:
+    """Error and traffic counters of a link (all zero for in-process backends)."""
+
+    frames_rx: int = 0
+    frames_tx: int = 0
+    crc_errors: int = 0
+    cobs_errors: int = 0
+    seq_gaps: int = 0
+    late_answers: int = 0
+    watchdog_trips: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters by name (a flat dict, for JSON and HDF5 attributes)."""
+        out = {
+            "frames_rx": self.frames_rx,
+            "frames_tx": self.frames_tx,
+            "crc_errors": self.crc_errors,
+            "cobs_errors": self.cobs_errors,
+            "seq_gaps": self.seq_gaps,
+            "late_answers": self.late_answers,
+            "watchdog_trips": self.watchdog_trips,
+        }
+        out.update(self.extra)
+        return out
+
+
+class BackendError(Exception):
+    """A backend could not do what was asked; the message names the device and the cause."""
+
+
+class BackendFault(BackendError):
+    """The backend has latched a fault (0 V, disarmed); :attr:`reason` says why."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """The contract every rig backend implements."""
+
+    @property
+    def state(self) -> BackendState:
+        """Current lifecycle state."""
+        ...
+
+    @property
+    def info(self) -> DeviceInfo:
+        """Device information (valid after :meth:`open`)."""
+        ...
+
+    @property
+    def device_clocked(self) -> bool:
+        """True when the device owns the sample clock (the loop paces on :meth:`read`)."""
+        ...
+
+    @property
+    def fault_reason(self) -> str | None:
+        """Why the backend is FAULTED, or None."""
+        ...
+
+    def open(self) -> DeviceInfo:
+        """Connect and configure. Raises :class:`BackendError` with a clear message."""
+        ...
+
+    def arm(self) -> None:
+        """Power the output stage; commands are accepted from now on."""
+        ...
+
+    def read(self, timeout_s: float) -> Sample:
+        """The next sample. Device-clocked: blocks up to ``timeout_s``. Raises BackendFault."""
+        ...
+
+    def write(self, command: Command) -> None:
+        """Apply a voltage, answering a sample. Ignored (0 V kept) unless ARMED."""
+        ...
+
+    def disarm(self) -> None:
+        """0 V and stop accepting commands."""
+        ...
+
+    def close(self) -> None:
+        """Disarm if needed and release the device. Safe to call twice."""
+        ...
+
+    def reset(self) -> None:
+        """Clear a latched fault (back to OPEN, disarmed)."""
+        ...
+
+    def counters(self) -> LinkCounters:
+        """The link counters so far."""
+        ...
