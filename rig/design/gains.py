@@ -1,0 +1,127 @@
+"""Choosing the gain a controller uses: ``lmi``, ``lqr``, ``paper`` or four numbers.
+
+:func:`resolve_gain` is what the simulator, the controller stack and the server
+call with the user's ``--gain`` / ``gain`` field. The LMI design of a given
+config is computed once per process and cached.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rig.design.lmi import DesignResult, design_lmi
+from rig.design.riccati import lqr_gain
+from rig.errors import RigInputError
+from rig.params import PAPER_GAIN, Config
+
+Matrix = NDArray[np.float64]
+
+#: The named gains ``resolve_gain`` understands (besides four numbers).
+GAIN_NAMES: tuple[str, ...] = ("lmi", "lqr", "paper")
+N_GAIN: int = 4
+
+_LMI_CACHE: dict[str, DesignResult] = {}
+
+
+@dataclass(frozen=True)
+class GainChoice:
+    """A gain for ``u = -K x`` and where it came from.
+
+    Attributes:
+        K: the gain, shape (4,) (V/m, V/m, V s/m, V s/m).
+        name: ``lmi`` (robust LMI design), ``lqr`` (nominal Riccati), ``paper``
+            (eq. 34 as printed, not certified) or ``user``.
+        design: the LMI design when ``name == "lmi"``, else None.
+    """
+
+    K: Matrix
+    name: str
+    design: DesignResult | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready view: ``K``, ``name`` and, for ``lmi``, the design's solver fields."""
+        out: dict[str, Any] = {"K": [float(v) for v in self.K], "name": self.name}
+        if self.design is not None:
+            d = self.design
+            out.update(
+                solver=d.solver,
+                status=d.status,
+                solve_time_s=d.solve_time_s,
+                certified=d.certified,
+                eps=d.eps,
+                scaling=list(d.scaling),
+                form=d.form,
+            )
+        return out
+
+
+def cached_lmi_design(config: Config) -> DesignResult:
+    """The default LMI design (``design_lmi(config)``), computed once per config in this process."""
+    key = json.dumps(config.to_dict(), sort_keys=True)
+    if key not in _LMI_CACHE:
+        _LMI_CACHE[key] = design_lmi(config)
+    return _LMI_CACHE[key]
+
+
+def parse_gain(values: str | Sequence[float] | Sequence[str]) -> Matrix:
+    """Four finite numbers from ``"K1,K2,K3,K4"``, a list of strings or a list of numbers.
+
+    Raises:
+        RigInputError: not four values, or one of them is not a finite number.
+    """
+    items: list[Any]
+    if isinstance(values, str):
+        items = [v for v in values.replace(",", " ").split()]
+    else:
+        items = []
+        for v in values:
+            if isinstance(v, str):
+                items.extend(p for p in v.replace(",", " ").split())
+            else:
+                items.append(v)
+    if len(items) != N_GAIN:
+        raise RigInputError(
+            f"gain must have {N_GAIN} entries (K for x_ac, x_pc, v_ac, v_pc), got {len(items)}: {list(items)}"
+        )
+    out = []
+    for i, v in enumerate(items):
+        if isinstance(v, bool):
+            raise RigInputError(f"gain entry {i + 1} must be a number, got {v!r}")
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise RigInputError(f"gain entry {i + 1} must be a number, got {v!r}") from None
+        if not math.isfinite(f):
+            raise RigInputError(f"gain entry {i + 1} must be finite, got {v!r}")
+        out.append(f)
+    return np.array(out, dtype=float)
+
+
+def resolve_gain(spec: str | Sequence[float], config: Config) -> GainChoice:
+    """The gain named by ``spec``: ``lmi``, ``lqr``, ``paper`` or ``"K1,K2,K3,K4"`` (or 4 numbers).
+
+    Raises:
+        RigInputError: an unknown name or a malformed list of numbers.
+        DesignNotCertifiedError: ``lmi`` was asked and the design cannot be certified.
+    """
+    if isinstance(spec, str):
+        name = spec.strip().lower()
+        if name == "lmi":
+            design = cached_lmi_design(config)
+            return GainChoice(K=np.asarray(design.K, dtype=float).copy(), name="lmi", design=design)
+        if name == "lqr":
+            return GainChoice(K=lqr_gain(config), name="lqr")
+        if name == "paper":
+            return GainChoice(K=np.array(PAPER_GAIN, dtype=float), name="paper")
+        if not any(ch.isdigit() for ch in name):
+            raise RigInputError(
+                f"gain {spec!r} is not known; allowed: {', '.join(GAIN_NAMES)} or 4 numbers K1,K2,K3,K4"
+            )
+    return GainChoice(K=parse_gain(spec), name="user")
