@@ -1,8 +1,20 @@
-"""HDF5 run files: one file per run, written incrementally (minimal first version).
+"""HDF5 run files: one file per run, written incrementally, crash-safe without SWMR.
 
 The schema is in ``docs/hdf5.md``. Per-tick datasets are chunked and resizable
 along their first axis; root attributes describe the run. Nested values (dicts,
 lists) are stored as JSON strings so that any HDF5 reader can show them.
+
+Two ways to fill a file:
+
+- :meth:`RunRecorder.append` blocks of rows yourself (``rig simulate``);
+- :meth:`RunRecorder.record_from` a :class:`~rig.runtime.ring.TickRing`: a writer
+  thread copies new rows from the ring every ``flush_interval_s`` (<= 0.5 s),
+  appends them and flushes, so a crash loses at most that interval and the file
+  still opens in h5py and ``h5dump`` with no repair step (no SWMR: see DESIGN.md).
+
+While the file is open, HDF5's file lock makes a second open fail (errno 11);
+:mod:`rig.runs` copes with that. ``status`` is ``running`` in the file until
+:meth:`RunRecorder.close` writes the final one.
 """
 
 from __future__ import annotations
@@ -10,6 +22,8 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import secrets
+import threading
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,8 +32,23 @@ import h5py
 import numpy as np
 
 from rig import __version__
+from rig.runtime.ring import TickRing
 
 RUN_STATUSES = ("running", "completed", "stopped", "faulted")
+#: Rows per chunk of the per-tick datasets.
+CHUNK_ROWS = 2048
+#: Default interval between the writer thread's flushes, s (the issue asks <= 0.5 s).
+DEFAULT_FLUSH_INTERVAL_S = 0.25
+
+
+_WRITING: set[Path] = set()
+_WRITING_LOCK = threading.Lock()
+
+
+def writing_paths() -> frozenset[Path]:
+    """Resolved paths of the run files this process has open for writing (HDF5 does not lock them against us)."""
+    with _WRITING_LOCK:
+        return frozenset(_WRITING)
 
 
 def new_run_id(now: _dt.datetime | None = None) -> str:
@@ -35,7 +64,7 @@ def _attr_value(value: Any) -> Any:
         return value
     if isinstance(value, np.ndarray):
         return value
-    if isinstance(value, list | tuple) and all(isinstance(v, int | float) for v in value):
+    if isinstance(value, list | tuple) and value and all(isinstance(v, int | float) for v in value):
         return np.asarray(value, dtype=float)
     return json.dumps(value, default=float)
 
@@ -49,8 +78,8 @@ def write_attrs(h5: h5py.File | h5py.Group, attrs: Mapping[str, Any]) -> None:
 class RunRecorder:
     """Writes one run to ``<runs_dir>/<run_id>.h5``.
 
-    Usage: create, :meth:`append` blocks of per-tick rows, :meth:`close` with the
-    final status. ``status`` is ``running`` in the file until :meth:`close`.
+    Usage: create, then :meth:`append` blocks of per-tick rows or :meth:`record_from`
+    a ring, then :meth:`close` with the final status.
     """
 
     def __init__(self, runs_dir: str | Path, attrs: Mapping[str, Any], run_id: str | None = None) -> None:
@@ -58,7 +87,10 @@ class RunRecorder:
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.run_id = run_id or new_run_id()
         self.path = self.runs_dir / f"{self.run_id}.h5"
+        self._lock = threading.Lock()
         self._h5 = h5py.File(self.path, "w")
+        with _WRITING_LOCK:
+            _WRITING.add(self.path.resolve())
         write_attrs(self._h5, attrs)
         write_attrs(
             self._h5,
@@ -71,9 +103,41 @@ class RunRecorder:
             },
         )
         self._h5.flush()
+        self._ring: TickRing | None = None
+        self._cursor = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._writer_error: BaseException | None = None
+        self.flush_interval_s = DEFAULT_FLUSH_INTERVAL_S
+        #: Rows the writer lost because it fell more than the ring's capacity behind.
+        self.rows_lost = 0
+        #: Rows written so far.
+        self.rows_written = 0
+        #: CPU time used by the writer thread, s.
+        self.writer_cpu_s = 0.0
+        #: Flushes made by the writer thread.
+        self.flushes = 0
 
-    def append(self, block: Mapping[str, np.ndarray]) -> None:
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` has run."""
+        return not self._h5.id.valid
+
+    # ---- writing ---------------------------------------------------------------
+    def set_attrs(self, attrs: Mapping[str, Any]) -> None:
+        """Add or replace root attributes now (flushed)."""
+        with self._lock:
+            write_attrs(self._h5, attrs)
+            self._h5.flush()
+
+    def append(self, block: Mapping[str, np.ndarray], flush: bool = True) -> None:
         """Append rows to per-tick datasets (created on first use, first axis = ticks)."""
+        with self._lock:
+            self._append(block)
+            if flush:
+                self._h5.flush()
+
+    def _append(self, block: Mapping[str, np.ndarray]) -> None:
         for name, data in block.items():
             arr = np.asarray(data)
             if name not in self._h5:
@@ -81,15 +145,64 @@ class RunRecorder:
                     name,
                     data=arr,
                     maxshape=(None, *arr.shape[1:]),
-                    chunks=(max(1, min(4096, max(len(arr), 1))), *arr.shape[1:]),
+                    chunks=(max(CHUNK_ROWS, min(4096, len(arr))), *arr.shape[1:]),
                 )
             else:
                 ds = self._h5[name]
                 n = ds.shape[0]
                 ds.resize(n + len(arr), axis=0)
                 ds[n:] = arr
-        self._h5.flush()
 
+    def append_rows(self, rows: np.ndarray, flush: bool = True) -> None:
+        """Append structured rows (:data:`rig.runtime.ring.TICK_DTYPE`), one dataset per field."""
+        if len(rows) == 0:
+            return
+        names = rows.dtype.names or ()
+        self.append({name: rows[name] for name in names}, flush=flush)
+        self.rows_written += len(rows)
+
+    # ---- the writer thread ------------------------------------------------------
+    def record_from(self, ring: TickRing, flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S) -> None:
+        """Start a writer thread that appends every new row of ``ring`` and flushes each ``flush_interval_s``."""
+        if not 0.0 < flush_interval_s <= 0.5:
+            raise ValueError(f"flush interval must be in (0, 0.5] s, got {flush_interval_s}")
+        self._ring = ring
+        self._cursor = ring.written
+        self.flush_interval_s = flush_interval_s
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._writer, name="rig-run-writer", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        assert self._ring is not None
+        rows, self._cursor, lost = self._ring.read_since(self._cursor)
+        self.rows_lost += lost
+        self.append_rows(rows, flush=True)
+        self.flushes += 1
+
+    def _writer(self) -> None:
+        cpu0 = time.thread_time()
+        try:
+            while not self._stop.wait(self.flush_interval_s):
+                self._drain()
+                self.writer_cpu_s = time.thread_time() - cpu0
+            self._drain()
+        except BaseException as exc:  # reported by close(); the loop must never be disturbed
+            self._writer_error = exc
+        finally:
+            self.writer_cpu_s = time.thread_time() - cpu0
+
+    def stop_writer(self) -> None:
+        """Stop the writer thread after a last drain of the ring (no-op if none)."""
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+        if self._writer_error is not None:
+            error, self._writer_error = self._writer_error, None
+            raise RuntimeError(f"the HDF5 writer thread failed: {error}") from error
+
+    # ---- the end -----------------------------------------------------------------
     def close(
         self,
         status: str,
@@ -98,20 +211,35 @@ class RunRecorder:
         link: Mapping[str, int] | None = None,
         extra_attrs: Mapping[str, Any] | None = None,
     ) -> Path:
-        """Write the final attributes and close the file; returns its path."""
+        """Drain the writer, write the final attributes and close the file; returns its path.
+
+        ``link`` (the link counters by name) is stored as the JSON root attribute
+        ``link`` and as one integer attribute per counter on the group ``/link``.
+        """
         if status not in RUN_STATUSES[1:]:
             raise ValueError(f"final status must be one of {RUN_STATUSES[1:]}, got {status!r}")
-        attrs: dict[str, Any] = {
-            "status": status,
-            "fault_reason": fault_reason or "",
-            "end_time": _dt.datetime.now(_dt.UTC).isoformat(),
-        }
-        if metrics is not None:
-            attrs["metrics"] = dict(metrics)
-        if link is not None:
-            attrs["link"] = dict(link)
-        if extra_attrs:
-            attrs.update(extra_attrs)
-        write_attrs(self._h5, attrs)
-        self._h5.close()
+        try:
+            self.stop_writer()
+        finally:
+            attrs: dict[str, Any] = {
+                "status": status,
+                "fault_reason": fault_reason or "",
+                "end_time": _dt.datetime.now(_dt.UTC).isoformat(),
+                "ring_rows_lost": self.rows_lost,
+            }
+            if metrics is not None:
+                attrs["metrics"] = dict(metrics)
+            if link is not None:
+                attrs["link"] = dict(link)
+            if extra_attrs:
+                attrs.update(extra_attrs)
+            with self._lock:
+                if link is not None:
+                    group = self._h5.require_group("link")
+                    for key, value in link.items():
+                        group.attrs[key] = int(value)
+                write_attrs(self._h5, attrs)
+                self._h5.close()
+            with _WRITING_LOCK:
+                _WRITING.discard(self.path.resolve())
         return self.path

@@ -1,0 +1,369 @@
+"""The control thread: read, estimate, compute, check, write, publish, at a fixed rate.
+
+Each tick (DESIGN.md, data flow)::
+
+    backend.read() -> ControlStack.step(counts, reference) -> SafetySupervisor.check() -> backend.write()
+                                                                   \\-> TickRing.push()
+
+Pacing:
+
+- host-clocked backends (the simulator): absolute deadlines ``t0 + k T``; the
+  thread sleeps until ``spin_s`` before the deadline, then spins to it
+  (:class:`DeadlineClock`). Lateness = wake time - deadline.
+- device-clocked backends (the serial DAQ): the device streams one sample per
+  period and :meth:`Backend.read` blocks for it; lateness = arrival time minus
+  the arrival the device clock predicts (the earliest arrival defines zero).
+
+An overrun (the tick ends after the next deadline) skips the missed periods
+instead of bursting to catch up; missed periods (or, device-clocked, sequence
+gaps) are counted and charged to the supervisor's deadline-miss budget.
+
+The thread never blocks on a subscriber or the disk: it only pushes rows into
+the bounded :class:`~rig.runtime.ring.TickRing`. ``gc`` is frozen and disabled
+for the run (collected after), and the interpreter's switch interval is cut so
+that another thread holding the GIL gives it back quickly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import gc
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from rig.hal.base import Backend, BackendError, BackendFault, Command
+from rig.runtime.maneuver import Maneuver
+from rig.runtime.ring import TickRing
+from rig.runtime.safety import HostWatchdog, SafetySupervisor
+
+#: Default spin stretch before each deadline, s (sleep covers the rest of the period).
+DEFAULT_SPIN_S: float = 300e-6
+#: Switch interval used during a run, s (Python's default is 5 ms).
+RUN_SWITCH_INTERVAL_S: float = 100e-6
+
+
+class RunStatus(enum.Enum):
+    """How a run ended (``running`` while it goes)."""
+
+    RUNNING = "running"
+    COMPLETED = "completed"
+    STOPPED = "stopped"
+    FAULTED = "faulted"
+
+
+class ControlStackLike(Protocol):
+    """What the loop needs of :class:`rig.control.stack.ControlStack`."""
+
+    period_s: float
+
+    def step(self, counts: tuple[int, int], reference_m: float) -> tuple[Any, Any]:
+        """(x_est (4,), ControlOutput) for the counts and the reference of both carts (m)."""
+        ...
+
+
+class DeadlineClock:
+    """Absolute-deadline pacing: sleep to ``spin_s`` before each deadline, then spin.
+
+    ``wait()`` returns the lateness of the wake-up (ns). ``advance(now_ns)`` moves to
+    the next deadline and returns how many periods were skipped because ``now_ns`` is
+    already past it (an overrun never bursts to catch up).
+    """
+
+    def __init__(self, period_s: float, spin_s: float = DEFAULT_SPIN_S, start_ns: int | None = None) -> None:
+        self.period_ns = round(period_s * 1e9)
+        self.spin_ns = round(spin_s * 1e9)
+        self.deadline_ns = start_ns if start_ns is not None else time.perf_counter_ns() + self.period_ns
+
+    def wait(self) -> int:
+        """Block until the current deadline; returns the lateness, ns (>= 0)."""
+        clock = time.perf_counter_ns
+        deadline = self.deadline_ns
+        remaining = deadline - clock()
+        if remaining > self.spin_ns:
+            time.sleep((remaining - self.spin_ns) * 1e-9)
+        now = clock()
+        while now < deadline:
+            now = clock()
+        return now - deadline
+
+    def advance(self, now_ns: int) -> int:
+        """Step to the next deadline after ``now_ns``; returns the number of periods skipped."""
+        self.deadline_ns += self.period_ns
+        if now_ns <= self.deadline_ns:
+            return 0
+        missed = (now_ns - self.deadline_ns) // self.period_ns + 1
+        self.deadline_ns += missed * self.period_ns
+        return int(missed)
+
+
+@dataclass
+class LoopResult:
+    """The outcome of a run of the loop.
+
+    Attributes:
+        status: completed, stopped or faulted.
+        fault_reason: the supervisor's latched reason (or the backend's), or None.
+        ticks: ticks executed.
+        missed_periods: deadline periods skipped (device-clocked: sequence gaps).
+        overrun_events: ticks after which at least one period was skipped.
+        trip_tick: the tick at which the fault latched, or None.
+        stats: lateness and compute-time figures (s), see :func:`timing_stats`.
+    """
+
+    status: RunStatus
+    fault_reason: str | None
+    ticks: int
+    missed_periods: int
+    overrun_events: int
+    trip_tick: int | None = None
+    stats: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready view."""
+        return {
+            "status": self.status.value,
+            "fault_reason": self.fault_reason,
+            "ticks": self.ticks,
+            "missed_periods": self.missed_periods,
+            "overrun_events": self.overrun_events,
+            "trip_tick": self.trip_tick,
+            **self.stats,
+        }
+
+
+def timing_stats(lateness_s: np.ndarray, compute_s: np.ndarray) -> dict[str, float]:
+    """Lateness p50/p99/p99.9/max and compute-time p50/p99/max of a run, s."""
+    if len(lateness_s) == 0:
+        return {}
+    lat = np.percentile(lateness_s, [50, 99, 99.9])
+    comp = np.percentile(compute_s, [50, 99])
+    return {
+        "lateness_p50_s": float(lat[0]),
+        "lateness_p99_s": float(lat[1]),
+        "lateness_p999_s": float(lat[2]),
+        "lateness_max_s": float(np.max(lateness_s)),
+        "compute_p50_s": float(comp[0]),
+        "compute_p99_s": float(comp[1]),
+        "compute_max_s": float(np.max(compute_s)),
+    }
+
+
+class ControlLoop:
+    """The fixed-rate control loop of one run.
+
+    Args:
+        backend: an open backend (armed by the loop, disarmed at the end).
+        stack: the control stack (``step(counts, reference_m)``).
+        supervisor: the safety supervisor (its fault latch survives the run).
+        maneuver: the reference over time and the run's duration.
+        ring: where every tick is published.
+        rate_hz: the loop rate, Hz (defaults to ``1 / stack.period_s``).
+        spin_s: spin stretch before each deadline (host-clocked), s.
+        on_tick: optional cheap callback ``(tick)`` after each publish (tests); must not block.
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        stack: ControlStackLike,
+        supervisor: SafetySupervisor,
+        maneuver: Maneuver,
+        ring: TickRing,
+        *,
+        rate_hz: float | None = None,
+        spin_s: float = DEFAULT_SPIN_S,
+        on_tick: Callable[[int], None] | None = None,
+    ) -> None:
+        self.backend = backend
+        self.stack = stack
+        self.supervisor = supervisor
+        self.maneuver = maneuver
+        self.ring = ring
+        self.rate_hz = float(rate_hz) if rate_hz else 1.0 / float(stack.period_s)
+        self.period_s = 1.0 / self.rate_hz
+        self.spin_s = spin_s
+        self.on_tick = on_tick
+        self.m_per_count = supervisor.limits.m_per_count
+        self._stop_reason: str | None = None
+        self._thread: threading.Thread | None = None
+        self.result: LoopResult | None = None
+        self.ticks = 0
+        self.missed_periods = 0
+        self.overrun_events = 0
+        self.started = threading.Event()
+
+    # ---- commands from other threads -----------------------------------------
+    def request_stop(self, reason: str = "stopped by the operator") -> None:
+        """Ask the loop to end the run as ``stopped`` at its next tick (0 V, disarm)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    def estop(self) -> None:
+        """Emergency stop: latch the supervisor's fault; the next tick writes 0 V and ends the run."""
+        self.supervisor.estop()
+
+    @property
+    def running(self) -> bool:
+        """True while the loop's thread (or :meth:`run`) is executing."""
+        return self.started.is_set() and self.result is None
+
+    def start(self) -> None:
+        """Run in a new thread (see :meth:`join`)."""
+        self._thread = threading.Thread(target=self.run, name="rig-control-loop", daemon=True)
+        self._thread.start()
+
+    def join(self, timeout_s: float | None = None) -> LoopResult | None:
+        """Wait for the thread started by :meth:`start`; returns the result (None if still running)."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        return self.result
+
+    # ---- the run -------------------------------------------------------------
+    def run(self) -> LoopResult:
+        """Run the maneuver to its end, a stop, or a fault, in the calling thread."""
+        old_switch = sys.getswitchinterval()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        sys.setswitchinterval(RUN_SWITCH_INTERVAL_S)
+        watchdog = HostWatchdog(self.supervisor, self.supervisor.limits.watchdog_s, on_timeout=self._emergency_disarm)
+        status = RunStatus.FAULTED
+        try:
+            self.supervisor.begin_run()
+            self.backend.arm()
+            watchdog.start()
+            self.started.set()
+            status = self._ticks(watchdog)
+        except BackendFault as exc:
+            self.supervisor.trip(f"backend fault: {exc.reason}")
+        except BackendError as exc:
+            self.supervisor.trip(f"backend error: {exc}")
+        finally:
+            watchdog.stop()
+            self.started.set()
+            self._safe_stop()
+            sys.setswitchinterval(old_switch)
+            gc.enable()
+            gc.unfreeze()
+            gc.collect()
+        if self.supervisor.faulted:
+            status = RunStatus.FAULTED
+        rows = self.ring.last(min(self.ticks, self.ring.capacity))
+        self.result = LoopResult(
+            status=status,
+            fault_reason=self.supervisor.fault_reason if status is RunStatus.FAULTED else self._stop_reason,
+            ticks=self.ticks,
+            missed_periods=self.missed_periods,
+            overrun_events=self.overrun_events,
+            trip_tick=self.supervisor.trip_tick,
+            stats=timing_stats(rows["lateness"], rows["compute_time"]),
+        )
+        return self.result
+
+    def _emergency_disarm(self) -> None:
+        with contextlib.suppress(BackendError):
+            self.backend.disarm()
+
+    def _safe_stop(self) -> None:
+        """0 V and disarmed, whatever happened."""
+        try:
+            if self._last_seq is not None:
+                self.backend.write(Command(0.0, self._last_seq))
+        except BackendError:
+            pass
+        self._emergency_disarm()
+        self.supervisor.disarm()
+
+    _last_seq: int | None = None
+
+    def _ticks(self, watchdog: HostWatchdog) -> RunStatus:
+        backend, stack, supervisor, ring, maneuver = self.backend, self.stack, self.supervisor, self.ring, self.maneuver
+        clock_ns = time.perf_counter_ns
+        device_clocked = bool(backend.device_clocked)
+        pacer = DeadlineClock(self.period_s, self.spin_s)
+        read_timeout_s = 10 * self.period_s if device_clocked else 1.0
+        end_s = maneuver.duration_s - 0.5 * self.period_s
+        m_per_count = self.m_per_count
+        reference_at = maneuver.reference_at
+        feed = watchdog.feed
+        on_tick = self.on_tick
+        t0_device: float | None = None
+        arrival_offset_ns: int | None = None
+        last_seq: int | None = None
+        tick = 0
+        while True:
+            if device_clocked:
+                sample = backend.read(read_timeout_s)
+                woke_ns = clock_ns()
+            else:
+                lateness_ns = pacer.wait()
+                woke_ns = clock_ns()
+                sample = backend.read(read_timeout_s)
+            t_read_ns = clock_ns()
+            if t0_device is None:
+                t0_device = sample.device_time_s
+            t_s = sample.device_time_s - t0_device
+            if device_clocked:
+                offset = woke_ns - round(t_s * 1e9)
+                if arrival_offset_ns is None or offset < arrival_offset_ns:
+                    arrival_offset_ns = offset
+                lateness_ns = offset - arrival_offset_ns
+                if last_seq is not None:
+                    gap = ((sample.seq - last_seq) & 0xFFFFFFFF) - 1
+                    if gap > 0:
+                        self.missed_periods += gap
+                        self.overrun_events += 1
+                        supervisor.note_missed_periods(tick, gap)
+            reference_m = reference_at(t_s)
+            counts = sample.counts
+            x_est, out = stack.step(counts, reference_m)
+            voltage = supervisor.check(tick, sample.seq, counts, x_est, out.voltage_cmd)
+            t_done_ns = clock_ns()
+            backend.write(Command(voltage, sample.seq))
+            last_seq = self._last_seq = sample.seq
+            feed()
+            ring.push(
+                (
+                    t_s,
+                    sample.seq,
+                    counts,
+                    (counts[0] * m_per_count, counts[1] * m_per_count),
+                    x_est,
+                    (reference_m, reference_m),
+                    voltage,
+                    out.voltage_cmd,
+                    out.feedback,
+                    out.smc,
+                    out.sliding,
+                    out.saturated,
+                    supervisor.armed,
+                    int(sample.flags),
+                    lateness_ns * 1e-9,
+                    (t_done_ns - t_read_ns) * 1e-9,
+                )
+            )
+            tick += 1
+            self.ticks = tick
+            if on_tick is not None:
+                on_tick(tick)
+            if supervisor.faulted:
+                return RunStatus.FAULTED
+            if self._stop_reason is not None:
+                return RunStatus.STOPPED
+            if t_s >= end_s:
+                return RunStatus.COMPLETED
+            if not device_clocked:
+                missed = pacer.advance(clock_ns())
+                if missed:
+                    self.missed_periods += missed
+                    self.overrun_events += 1
+                    supervisor.note_missed_periods(tick, missed)
+                    if supervisor.faulted:
+                        return RunStatus.FAULTED
