@@ -18,6 +18,7 @@ passes ``scaling`` so that ``A_s = S^-1 A S``, ``B_s = S^-1 B`` and ``K_s = K S`
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -207,7 +208,9 @@ def quadratic_stability(
         cons.append(0.5 * (M + M.T) << 0)
     prob = cp.Problem(cp.Maximize(t), cons)
     try:
-        prob.solve(solver=solver)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": the numpy check below decides
+            prob.solve(solver=solver)
     except cp.SolverError:
         return QuadraticStability(False, float("nan"), max_condition, "solver_error", None)
     status = str(prob.status)
@@ -215,5 +218,5 @@ def quadratic_stability(
         return QuadraticStability(False, float("nan"), max_condition, status, None)
     cert = check_certificate(K, P.value, vertices, s)
     margin = float(t.value)
-    stable = status == "optimal" and margin > 0 and cert.passed
+    stable = status in ("optimal", "optimal_inaccurate") and margin > 0 and cert.passed
     return QuadraticStability(stable, margin, max_condition, status, cert, np.asarray(P.value))

@@ -30,6 +30,7 @@ either of these; :mod:`rig.design.analysis` computes the real margins.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -223,7 +224,9 @@ class AlqrProblem:
             self.u_max_sq.value = u_max**2
         t0 = time.perf_counter()
         try:
-            self.problem.solve(solver=solver, **SOLVER_OPTIONS.get(solver, {}))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": the status is reported
+                self.problem.solve(solver=solver, **SOLVER_OPTIONS.get(solver, {}))
         except cp.SolverError as exc:
             raise DesignNotCertifiedError(f"the LMI solver {solver} failed: {exc}") from None
         elapsed = time.perf_counter() - t0
