@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rig.hal.base import Backend, BackendError, BackendFault, Command
+from rig.hal.base import Backend, BackendError, BackendFault, BackendTimeout, Command
 from rig.runtime.maneuver import Maneuver
 from rig.runtime.ring import TickRing
 from rig.runtime.safety import HostWatchdog, SafetySupervisor
@@ -237,6 +237,9 @@ class ControlLoop:
         status = RunStatus.FAULTED
         try:
             self.supervisor.begin_run()
+            reset_stack = getattr(self.stack, "reset", None)
+            if reset_stack is not None:
+                reset_stack()  # estimator at rest at the first sample's counts, sliding surface forgotten
             self.backend.arm()
             watchdog.start()
             self.started.set()
@@ -300,7 +303,13 @@ class ControlLoop:
         tick = 0
         while True:
             if device_clocked:
-                sample = backend.read(read_timeout_s)
+                try:
+                    sample = backend.read(read_timeout_s)
+                except BackendTimeout:
+                    # No sample yet: the backend's own watchdog faults if it lasts; ours sees no tick.
+                    if self._stop_reason is not None or supervisor.faulted:
+                        return RunStatus.FAULTED if supervisor.faulted else RunStatus.STOPPED
+                    continue
                 woke_ns = clock_ns()
             else:
                 lateness_ns = pacer.wait()

@@ -161,6 +161,11 @@ class RunRecorder:
         self.append({name: rows[name] for name in names}, flush=flush)
         self.rows_written += len(rows)
 
+    def read(self, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """The per-tick datasets ``names`` written so far (those that exist), read back from the open file."""
+        with self._lock:
+            return {name: self._h5[name][()] for name in names if name in self._h5}
+
     # ---- the writer thread ------------------------------------------------------
     def record_from(self, ring: TickRing, flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S) -> None:
         """Start a writer thread that appends every new row of ``ring`` and flushes each ``flush_interval_s``."""

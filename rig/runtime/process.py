@@ -1,0 +1,426 @@
+"""The controller process: the backend, the control loop and the recorder, away from the server's GIL.
+
+The server creates a :class:`ControllerClient` and calls :meth:`ControllerClient.start`,
+which spawns a process that opens the backend and waits for commands on a pipe.
+Commands are dicts ``{"op": ..., "params": {...}}``; every reply is
+``{"ok": bool, "error": str | None, "code": None | "busy" | "faulted" | "invalid", ...}``.
+
+Ops:
+
+- ``status``: the fields of ``GET /api/status`` (``state`` idle|running|faulted,
+  ``backend``, ``rate_hz``, ``armed``, ``fault_reason``, ``run_id``, ``loop``,
+  ``link``, ``controller_pid``, ...);
+- ``start``: the maneuver body (``reference`` m, ``duration`` s, ``gain``, ``smc``,
+  ``xi``, ``smc_band`` m, ``estimator``, ``sequence`` [[ref m, dwell s], ...],
+  ``travel_limit`` m, ``speed_limit`` m/s); answers ``run_id``. ``busy`` while a run
+  goes, ``faulted`` while a fault is latched, ``invalid`` for a bad body (nothing moves);
+- ``stop``: the current run ends as ``stopped`` (0 V);
+- ``estop``: 0 V at the next tick, fault latched;
+- ``reset``: clear a latched fault.
+
+Samples leave the process on a second, one-way pipe: a publisher thread reads
+the loop's ring every :data:`PUBLISH_PERIOD_S` and sends one batch
+``{"type": "samples", "t": [...], "x_ac": [...], "x_pc": [...], "reference": [...],
+"voltage": [...], "sliding": [...]}``; state changes go the same way as
+``{"type": "state", "state": ..., "run_id": ..., "fault_reason": ...}``. In the
+server, a reader thread empties that pipe into a bounded queue that
+:meth:`ControllerClient.drain` returns, so a slow server loses old batches and
+the control loop never waits for it. If the server process dies, the pipe's
+end-of-file stops the run (0 V, closed as ``stopped``) and ends the process.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from rig.errors import RigError, RigInputError
+from rig.params import Config
+
+#: The publisher's period, s (25 batches/s).
+PUBLISH_PERIOD_S: float = 0.04
+#: Batches kept in the server for :meth:`ControllerClient.drain` (older ones are dropped).
+CLIENT_QUEUE_BATCHES: int = 500
+#: Keys the ``start`` op accepts.
+START_KEYS = frozenset(
+    {
+        "reference",
+        "duration",
+        "gain",
+        "smc",
+        "xi",
+        "smc_band",
+        "estimator",
+        "sequence",
+        "travel_limit",
+        "speed_limit",
+    }
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# The child process
+# ----------------------------------------------------------------------------------------------
+class _Publisher:
+    """Sends the ring's new rows and queued state events over ``conn``, from its own thread."""
+
+    def __init__(self, session: Any, conn: Connection) -> None:
+        self.session = session
+        self.conn = conn
+        self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=1000)
+        self._stop = threading.Event()
+        self._cursor = session.ring.written
+        self._thread = threading.Thread(target=self._run, name="rig-publisher", daemon=True)
+        self.lost_rows = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+    def event(self, **fields: Any) -> None:
+        self.events.append({"type": "state", **fields})
+
+    def _run(self) -> None:
+        while not self._stop.wait(PUBLISH_PERIOD_S):
+            try:
+                self._once()
+            except (BrokenPipeError, EOFError, OSError):
+                return
+
+    def _once(self) -> None:
+        rows, self._cursor, lost = self.session.ring.read_since(self._cursor)
+        self.lost_rows += lost
+        if len(rows):
+            position = rows["position"]
+            self.conn.send(
+                {
+                    "type": "samples",
+                    "run_id": self.session.run_id,
+                    "t": rows["time"].tolist(),
+                    "x_ac": position[:, 0].tolist(),
+                    "x_pc": position[:, 1].tolist(),
+                    "reference": rows["reference"][:, 0].tolist(),
+                    "voltage": rows["voltage"].tolist(),
+                    "sliding": rows["sliding"].tolist(),
+                }
+            )
+        while self.events:
+            self.conn.send(self.events.popleft())
+
+
+def _reply(ok: bool = True, error: str | None = None, code: str | None = None, **fields: Any) -> dict[str, Any]:
+    return {"ok": ok, "error": error, "code": code, **fields}
+
+
+def _number(params: dict[str, Any], key: str, default: float | None) -> float | None:
+    value = params.get(key, default)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise RigInputError(f"{key} must be a number, got {value!r}")
+    return float(value)
+
+
+def _start_request(params: dict[str, Any], rate_hz: float, config: Config) -> tuple[Any, Any, Any]:
+    """(ControllerSpec, Maneuver, SafetyLimits) of a ``start`` body; RigInputError names the bad field."""
+    from rig.control.stack import ControllerSpec
+    from rig.runtime.maneuver import DEFAULT_DURATION_S, DEFAULT_REFERENCE_M, Maneuver
+    from rig.runtime.safety import SafetyLimits
+
+    unknown = sorted(set(params) - START_KEYS)
+    if unknown:
+        raise RigInputError(f"unknown maneuver field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(START_KEYS))}")
+    travel = _number(params, "travel_limit", SafetyLimits().travel_limit_m)
+    speed = _number(params, "speed_limit", SafetyLimits().speed_limit_m_s)
+    limits = SafetyLimits(u_max_v=config.design.u_max, travel_limit_m=travel, speed_limit_m_s=speed)
+    sequence = params.get("sequence")
+    if sequence:
+        try:
+            steps = [(float(r), float(d)) for r, d in sequence]
+        except (TypeError, ValueError):
+            raise RigInputError("sequence must be a list of [reference m, dwell s] pairs") from None
+        maneuver = Maneuver.sequence(steps, travel_limit_m=limits.travel_limit_m)
+    else:
+        maneuver = Maneuver.step(
+            _number(params, "reference", DEFAULT_REFERENCE_M),
+            _number(params, "duration", DEFAULT_DURATION_S),
+            travel_limit_m=limits.travel_limit_m,
+        )
+    gain = params.get("gain", "lmi")
+    if isinstance(gain, list | tuple):
+        gain = ",".join(str(float(g)) for g in gain)
+    xi = params.get("xi", "matched")
+    if isinstance(xi, list):
+        xi = tuple(float(v) for v in xi)
+    spec = ControllerSpec(
+        gain=str(gain),
+        smc=bool(params.get("smc", True)),
+        xi=xi,
+        smc_band_m=_number(params, "smc_band", None),
+        rate_hz=rate_hz,
+        estimator=str(params.get("estimator", "derivative")),
+    )
+    return spec, maneuver, limits
+
+
+def _controller_main(cmd: Connection, out: Connection, settings: dict[str, Any]) -> None:
+    """The controller process's entry point (see the module docstring)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when we stop, over the pipe
+    from rig.hal.base import BackendState
+    from rig.hal.factory import make_backend
+    from rig.runtime.session import RunSession, SessionBusy, SessionFaulted
+
+    config: Config = settings["config"]
+    rate_hz = float(settings["rate_hz"])
+    try:
+        backend = make_backend(
+            settings["backend"],
+            settings["device"],
+            config,
+            rate_hz,
+            settings["seed"],
+            settings["paced"],
+            settings["sim_settings"],
+        )
+        if backend.state is BackendState.CLOSED:
+            backend.open()
+    except Exception as exc:
+        cmd.send(_reply(False, f"cannot open the {settings['backend']} backend: {exc}", "unavailable"))
+        return
+    base_attrs = {"backend": settings["backend"], "device": settings["device"] or "", "seed": settings["seed"]}
+    session = RunSession(backend, config, settings["runs_dir"], rate_hz=rate_hz, base_attrs=base_attrs)
+    publisher = _Publisher(session, out)
+    publisher.start()
+
+    def finished(outcome: Any) -> None:
+        publisher.event(
+            state="faulted" if outcome.status == "faulted" or session.supervisor.faulted else "idle",
+            run_id=outcome.run_id,
+            status=outcome.status,
+            fault_reason=outcome.fault_reason or None,
+            metrics=outcome.metrics,
+        )
+
+    def handle(op: str, params: dict[str, Any]) -> dict[str, Any]:
+        if op == "status":
+            return _reply(**session.status(), backend=settings["backend"], controller_pid=os.getpid())
+        if op == "start":
+            try:
+                spec, maneuver, limits = _start_request(params, rate_hz, config)
+                run_id = session.start(spec, maneuver, limits, on_finished=finished)
+            except SessionBusy as exc:
+                return _reply(False, str(exc), "busy")
+            except SessionFaulted as exc:
+                return _reply(False, str(exc), "faulted")
+            except RigError as exc:
+                return _reply(False, str(exc), "invalid")
+            publisher.event(state="running", run_id=run_id, fault_reason=None)
+            return _reply(run_id=run_id, warnings=session.warnings)
+        if op == "stop":
+            was = session.run_id if session.running else None
+            session.stop()
+            session.wait(10.0)
+            return _reply(run_id=was, state=session.state)
+        if op == "estop":
+            session.estop()
+            publisher.event(state="faulted", run_id=session.run_id, fault_reason=session.fault_reason)
+            return _reply(state="faulted", fault_reason=session.fault_reason)
+        if op == "reset":
+            try:
+                session.reset()
+            except SessionBusy as exc:
+                return _reply(False, str(exc), "busy")
+            except RigError as exc:
+                return _reply(False, f"reset failed: {exc}", "faulted")
+            publisher.event(state=session.state, run_id=None, fault_reason=session.fault_reason)
+            return _reply(state=session.state)
+        return _reply(False, f"unknown op {op!r}; allowed: status, start, stop, estop, reset", "invalid")
+
+    cmd.send(_reply(pid=os.getpid(), info=str(backend.info)))
+    try:
+        while True:
+            try:
+                if not cmd.poll(0.2):
+                    continue
+                message = cmd.recv()
+            except (EOFError, OSError):
+                break  # the server is gone: stop safely
+            op = str(message.get("op", ""))
+            if op == "shutdown":
+                break
+            try:
+                reply = handle(op, dict(message.get("params") or {}))
+            except Exception as exc:  # never die on one bad command
+                reply = _reply(False, f"{op} failed: {type(exc).__name__}: {exc}", "invalid")
+            try:
+                cmd.send(reply)
+            except (BrokenPipeError, OSError):
+                break
+    finally:
+        session.stop("controller process closing")
+        session.wait(30.0)
+        with contextlib.suppress(Exception):
+            backend.disarm()
+        with contextlib.suppress(Exception):
+            backend.close()
+        publisher.stop()
+        with contextlib.suppress(Exception):
+            cmd.send(_reply(state="closed"))
+
+
+# ----------------------------------------------------------------------------------------------
+# The server side
+# ----------------------------------------------------------------------------------------------
+class ControllerClient:
+    """The server's handle on the controller process (see the module docstring).
+
+    Args:
+        backend: ``sim`` or ``serial``.
+        device: the serial port (serial backend).
+        runs_dir: where run files go.
+        config: plant and design parameters (default: the paper's).
+        rate_hz: control rate, Hz.
+        seed: the simulated plant's seed.
+        paced: run the simulator in real time (the server always wants True).
+        sim_settings: a :class:`rig.sim.plant.SimSettings` (default: the simulator's).
+    """
+
+    def __init__(
+        self,
+        backend: str = "sim",
+        device: str | None = None,
+        runs_dir: Path = Path("runs"),
+        config: Config | None = None,
+        rate_hz: float = 1000.0,
+        *,
+        seed: int | None = 0,
+        paced: bool = True,
+        sim_settings: Any = None,
+    ) -> None:
+        self.settings: dict[str, Any] = {
+            "backend": backend,
+            "device": device,
+            "runs_dir": str(runs_dir),
+            "config": config or Config(),
+            "rate_hz": float(rate_hz),
+            "seed": seed,
+            "paced": paced,
+            "sim_settings": sim_settings,
+        }
+        self._process: mp.process.BaseProcess | None = None
+        self._cmd: Connection | None = None
+        self._out: Connection | None = None
+        self._lock = threading.Lock()
+        self._queue: collections.deque[dict[str, Any]] = collections.deque(maxlen=CLIENT_QUEUE_BATCHES)
+        self._reader: threading.Thread | None = None
+        self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        """The controller process's id (None before :meth:`start`)."""
+        return self._process.pid if self._process is not None else None
+
+    def start(self, timeout_s: float = 60.0) -> None:
+        """Spawn the controller process and wait until its backend is open. Raises RigError if it cannot."""
+        ctx = mp.get_context("spawn")
+        cmd_parent, cmd_child = ctx.Pipe(duplex=True)
+        out_parent, out_child = ctx.Pipe(duplex=False)
+        self._process = ctx.Process(
+            target=_controller_main,
+            args=(cmd_child, out_child, self.settings),
+            name="rig-controller",
+            daemon=True,
+        )
+        self._process.start()
+        cmd_child.close()
+        out_child.close()
+        self._cmd, self._out = cmd_parent, out_parent
+        if not cmd_parent.poll(timeout_s):
+            self._kill()
+            raise RigError(f"the controller process did not start within {timeout_s:.0f} s")
+        try:
+            ready = cmd_parent.recv()
+        except EOFError:
+            self._kill()
+            raise RigError("the controller process exited while starting") from None
+        if not ready.get("ok"):
+            self._process.join(5.0)
+            raise RigError(str(ready.get("error")))
+        self._reader = threading.Thread(target=self._read_samples, name="rig-controller-reader", daemon=True)
+        self._reader.start()
+
+    def _read_samples(self) -> None:
+        assert self._out is not None
+        while True:
+            try:
+                item = self._out.recv()
+            except (EOFError, OSError):
+                return
+            self._queue.append(item)
+
+    def request(self, op: str, **params: Any) -> dict[str, Any]:
+        """Send one command and wait for its reply (see the ops in the module docstring)."""
+        if self._cmd is None or self._closed:
+            raise RigError("the controller process is not running")
+        timeout_s = 120.0 if op == "start" else 30.0
+        with self._lock:
+            self._cmd.send({"op": op, "params": params})
+            if not self._cmd.poll(timeout_s):
+                raise RigError(f"the controller process did not answer {op!r} within {timeout_s:.0f} s")
+            try:
+                return dict(self._cmd.recv())
+            except EOFError:
+                raise RigError("the controller process has exited") from None
+
+    def drain(self) -> list[dict[str, Any]]:
+        """Sample batches and state events received since the last call (never blocks)."""
+        items: list[dict[str, Any]] = []
+        queue = self._queue
+        while queue:
+            try:
+                items.append(queue.popleft())
+            except IndexError:
+                break
+        return items
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """0 V, the current run closed as ``stopped``, the process joined. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._cmd is not None and self._process is not None and self._process.is_alive():
+            with self._lock, contextlib.suppress(BrokenPipeError, EOFError, OSError):
+                self._cmd.send({"op": "shutdown", "params": {}})
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline and self._process.is_alive():
+                    if self._cmd.poll(0.1):
+                        self._cmd.recv()
+                        break
+        if self._process is not None:
+            self._process.join(timeout_s)
+            if self._process.is_alive():
+                self._kill()
+        if self._reader is not None:
+            self._reader.join(2.0)  # ends at the pipe's end-of-file once the process has exited
+        for conn in (self._cmd, self._out):
+            if conn is not None:
+                conn.close()
+
+    def _kill(self) -> None:
+        if self._process is not None and self._process.is_alive():
+            self._process.terminate()
+            self._process.join(5.0)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join()

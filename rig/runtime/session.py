@@ -1,0 +1,345 @@
+"""One rig, one run at a time: the backend, the supervisor, the loop, the ring and the recorder together.
+
+:class:`RunSession` is what both ``rig run`` (in-process) and the controller
+process (:mod:`rig.runtime.process`) drive. It owns an open backend and a
+:class:`~rig.runtime.safety.SafetySupervisor` whose fault latch outlives a run;
+:meth:`RunSession.start` builds the control stack, opens the run's HDF5 file,
+starts the writer thread and the control thread, and returns the run id. When
+the loop ends (completed, stopped or faulted) the same thread drains the
+writer, computes the metrics and closes the file with its final status.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rig.errors import RigError, RigInputError
+from rig.hal.base import Backend, BackendError, BackendState
+from rig.params import Config
+from rig.runtime.loop import DEFAULT_SPIN_S, ControlLoop, LoopResult, RunStatus
+from rig.runtime.maneuver import Maneuver
+from rig.runtime.recorder import DEFAULT_FLUSH_INTERVAL_S, RunRecorder
+from rig.runtime.ring import TickRing
+from rig.runtime.safety import SafetyLimits, SafetySupervisor
+
+
+class SessionBusy(RigError):
+    """A run is already going."""
+
+
+class SessionFaulted(RigError):
+    """A fault is latched; reset first."""
+
+
+@dataclass
+class RunOutcome:
+    """How a run ended and where it is stored.
+
+    Attributes:
+        run_id, path: the run and its HDF5 file.
+        status: completed, stopped or faulted.
+        fault_reason: why it faulted ('' otherwise), or why it stopped.
+        metrics: :func:`rig.metrics.step_metrics` of the run.
+        link: the backend's link counters by name.
+        loop: the loop's figures (:meth:`LoopResult.to_dict`).
+        writer: the writer thread's figures (rows, flushes, CPU s, rows lost, file bytes).
+    """
+
+    run_id: str
+    path: Path
+    status: str
+    fault_reason: str
+    metrics: dict[str, Any]
+    link: dict[str, int]
+    loop: dict[str, Any]
+    writer: dict[str, Any] = field(default_factory=dict)
+
+
+def _jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if hasattr(value, "value") and not isinstance(value, int | float | str):  # enums
+        return value.value
+    return value
+
+
+def compute_metrics(data: Mapping[str, np.ndarray], maneuver: Maneuver) -> dict[str, Any]:
+    """Step metrics of a run (the first segment's step, over its own window); {} if too short."""
+    if "time" not in data or len(data["time"]) < 2:
+        return {}
+    from rig.metrics import step_metrics
+
+    t = np.asarray(data["time"])
+    window = np.ones(len(t), dtype=bool)
+    if len(maneuver.segments) > 1:
+        window = t < maneuver.segments[1][0]
+    if window.sum() < 2:
+        return {}
+    saturated = data.get("saturated")
+    smc = data.get("smc")
+    return step_metrics(
+        t[window],
+        np.asarray(data["position"])[window],
+        float(maneuver.segments[0][1]),
+        np.asarray(data["voltage"])[window],
+        saturated=None if saturated is None else np.asarray(saturated)[window].astype(bool),
+        smc_term=None if smc is None else np.asarray(smc)[window],
+    )
+
+
+class RunSession:
+    """An open backend and its supervisor; runs one maneuver at a time (see the module docstring).
+
+    Args:
+        backend: an open backend (``open()`` already called).
+        config: plant and design parameters (for the control stack and the run's attributes).
+        runs_dir: where run files go.
+        rate_hz: loop rate, Hz.
+        base_attrs: root attributes added to every run (backend kind, device, seed, sim settings, ...).
+        spin_s: the loop's spin stretch, s.
+        flush_interval_s: the writer's flush interval, s (<= 0.5).
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        config: Config,
+        runs_dir: str | Path,
+        *,
+        rate_hz: float = 1000.0,
+        base_attrs: Mapping[str, Any] | None = None,
+        spin_s: float = DEFAULT_SPIN_S,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+    ) -> None:
+        self.backend = backend
+        self.config = config
+        self.runs_dir = Path(runs_dir)
+        self.rate_hz = float(rate_hz)
+        self.base_attrs = dict(base_attrs or {})
+        self.spin_s = spin_s
+        self.flush_interval_s = flush_interval_s
+        self.supervisor = SafetySupervisor(SafetyLimits(u_max_v=config.design.u_max), rate_hz=self.rate_hz)
+        self.ring = TickRing()
+        self.loop: ControlLoop | None = None
+        self.recorder: RunRecorder | None = None
+        self.run_id: str | None = None
+        self.last_outcome: RunOutcome | None = None
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._on_finished: Callable[[RunOutcome], None] | None = None
+        self.warnings: list[str] = []
+
+    # ---- state -----------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        """True while a run's thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def state(self) -> str:
+        """``running``, ``faulted`` or ``idle``."""
+        if self.running:
+            return "running"
+        if self.supervisor.faulted or self.backend.state is BackendState.FAULTED:
+            return "faulted"
+        return "idle"
+
+    @property
+    def fault_reason(self) -> str | None:
+        """The latched fault's reason (supervisor's, else the backend's), or None."""
+        return self.supervisor.fault_reason or self.backend.fault_reason
+
+    # ---- commands ----------------------------------------------------------------
+    def start(
+        self,
+        spec: Any,
+        maneuver: Maneuver,
+        limits: SafetyLimits | None = None,
+        attrs: Mapping[str, Any] | None = None,
+        on_finished: Callable[[RunOutcome], None] | None = None,
+    ) -> str:
+        """Start a run of ``maneuver`` with the controller ``spec`` (a ControllerSpec); returns its run id.
+
+        Raises :class:`SessionBusy` while a run goes, :class:`SessionFaulted` while a fault
+        is latched, and RigInputError / DesignNotCertifiedError for a bad request (nothing moved).
+        """
+        with self._lock:
+            if self.running:
+                raise SessionBusy(f"run {self.run_id} is already running; stop it first")
+            if self.state == "faulted":
+                raise SessionFaulted(f"the rig is faulted ({self.fault_reason}); reset it first")
+            limits = limits or SafetyLimits(u_max_v=self.config.design.u_max)
+            if maneuver.travel_limit_m != limits.travel_limit_m:
+                raise RigInputError(
+                    f"the maneuver was checked against +-{maneuver.travel_limit_m} m but the supervisor "
+                    f"limit is +-{limits.travel_limit_m} m"
+                )
+            from rig.control.stack import build_stack
+
+            stack = build_stack(spec, self.config)
+            # Compile and warm the per-tick kernels now, not in the first tick (the loop resets the stack).
+            stack.step((0, 0), 0.0)
+            self.warnings = list(getattr(stack, "warnings", []) or [])
+            self.supervisor.limits = limits
+            run_attrs = self._run_attrs(stack, spec, maneuver, limits)
+            run_attrs.update(attrs or {})
+            recorder = RunRecorder(self.runs_dir, run_attrs)
+            loop = ControlLoop(
+                self.backend, stack, self.supervisor, maneuver, self.ring, rate_hz=self.rate_hz, spin_s=self.spin_s
+            )
+            recorder.record_from(self.ring, self.flush_interval_s)
+            self.loop, self.recorder, self.run_id = loop, recorder, recorder.run_id
+            self._on_finished = on_finished
+            self._maneuver = maneuver
+            self._thread = threading.Thread(target=self._run, name=f"rig-run-{recorder.run_id}", daemon=True)
+            self._thread.start()
+            return recorder.run_id
+
+    def _run_attrs(self, stack: Any, spec: Any, maneuver: Maneuver, limits: SafetyLimits) -> dict[str, Any]:
+        attrs: dict[str, Any] = dict(self.base_attrs)
+        stack_attrs = stack.attrs() if hasattr(stack, "attrs") else {}
+        attrs.update({k: _jsonable(v) for k, v in stack_attrs.items()})
+        attrs.setdefault("gain", np.asarray(stack.K, dtype=float))
+        attrs.setdefault("controller", _jsonable(spec))
+        attrs["controller_spec"] = _jsonable(spec)
+        attrs.setdefault("ks", float(self.config.plant.K_s))
+        attrs["config"] = self.config.to_dict()
+        attrs["maneuver"] = maneuver.to_dict()
+        attrs["reference_m"] = float(maneuver.segments[0][1])
+        attrs["duration_s"] = float(maneuver.duration_s)
+        attrs["rate_hz"] = self.rate_hz
+        attrs["safety_limits"] = limits.to_dict()
+        attrs["travel_limit_m"] = limits.travel_limit_m
+        attrs["warnings"] = self.warnings
+        with contextlib.suppress(BackendError):
+            attrs["device_info"] = _jsonable(self.backend.info)
+        return attrs
+
+    def _run(self) -> None:
+        loop, recorder = self.loop, self.recorder
+        assert loop is not None and recorder is not None
+        try:
+            result = loop.run()
+        except Exception as exc:  # a bug in a stack must still end the run safely and close the file
+            self.supervisor.trip(f"internal error in the control loop: {type(exc).__name__}: {exc}")
+            result = LoopResult(RunStatus.FAULTED, self.supervisor.fault_reason, loop.ticks, 0, 0)
+        self.last_outcome = self._finish(result, recorder)
+        callback = self._on_finished
+        if callback is not None:
+            callback(self.last_outcome)
+
+    def _finish(self, result: LoopResult, recorder: RunRecorder) -> RunOutcome:
+        link: dict[str, int] = {}
+        with contextlib.suppress(BackendError):
+            link = {k: int(v) for k, v in self.backend.counters().as_dict().items()}
+        writer_error = ""
+        try:
+            recorder.stop_writer()
+        except RuntimeError as exc:
+            writer_error = str(exc)
+        metrics: dict[str, Any] = {}
+        try:
+            metrics = compute_metrics(
+                recorder.read(("time", "position", "voltage", "saturated", "smc")), self._maneuver
+            )
+        except Exception as exc:  # metrics must never lose the run
+            metrics = {"error": f"{type(exc).__name__}: {exc}"}
+        status = result.status.value
+        reason = result.fault_reason or ""
+        writer = {
+            "rows_written": recorder.rows_written,
+            "rows_lost": recorder.rows_lost,
+            "flushes": recorder.flushes,
+            "writer_cpu_s": recorder.writer_cpu_s,
+        }
+        path = recorder.close(
+            status,
+            fault_reason=reason,
+            metrics=metrics,
+            link=link,
+            extra_attrs={"loop": result.to_dict(), "writer": writer, "writer_error": writer_error},
+        )
+        writer["file_bytes"] = path.stat().st_size
+        return RunOutcome(recorder.run_id, path, status, reason, metrics, link, result.to_dict(), writer)
+
+    def stop(self, reason: str = "stopped by the operator") -> None:
+        """End the current run as ``stopped`` (0 V, disarm); no-op when idle."""
+        loop = self.loop
+        if loop is not None and self.running:
+            loop.request_stop(reason)
+
+    def estop(self) -> None:
+        """Emergency stop: latch the fault (the loop writes 0 V at its next tick), disarm the backend if idle."""
+        self.supervisor.estop()
+        if not self.running:
+            with contextlib.suppress(BackendError):
+                self.backend.disarm()
+
+    def reset(self) -> None:
+        """Clear a latched fault (supervisor and backend). Refused while a run goes."""
+        if self.running:
+            raise SessionBusy("cannot reset while a run is going")
+        self.supervisor.reset()
+        if self.backend.state is BackendState.FAULTED:
+            self.backend.reset()
+
+    def wait(self, timeout_s: float | None = None) -> RunOutcome | None:
+        """Wait for the current run to end (and its file to be closed); returns its outcome."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                return None
+        return self.last_outcome
+
+    def loop_stats(self) -> dict[str, Any]:
+        """Live loop figures: ticks, missed periods, overruns, lateness/compute of the last 1000 ticks (s)."""
+        from rig.runtime.loop import timing_stats
+
+        loop = self.loop
+        if loop is None:
+            return {}
+        rows = self.ring.last(min(1000, max(loop.ticks, 0)))
+        return {
+            "ticks": loop.ticks,
+            "missed_periods": loop.missed_periods,
+            "overrun_events": loop.overrun_events,
+            **timing_stats(rows["lateness"], rows["compute_time"]),
+        }
+
+    def status(self) -> dict[str, Any]:
+        """The fields of ``GET /api/status`` that the session knows."""
+        try:
+            link = self.backend.counters().as_dict()
+        except BackendError:
+            link = {}
+        return {
+            "state": self.state,
+            "rate_hz": self.rate_hz,
+            "armed": self.supervisor.armed,
+            "fault_reason": self.fault_reason,
+            "run_id": self.run_id if self.running else None,
+            "last_run_id": self.run_id,
+            "last_status": self.last_outcome.status if self.last_outcome else None,
+            "loop": self.loop_stats(),
+            "link": link,
+            "travel_limit_m": self.supervisor.limits.travel_limit_m,
+            "warnings": self.warnings,
+            "time_unix": time.time(),
+        }
