@@ -95,29 +95,41 @@ class SimResult:
     saturated: NDArray[np.bool_]
     smc_active: NDArray[np.bool_]
     final_state: Array
+    m_per_count: float
 
     @property
     def position(self) -> Array:
         """True cart positions (N, 2), m."""
         return self.state[:, :2]
 
+    @property
+    def measured_position(self) -> Array:
+        """Positions from the encoder counts (N, 2), m (what a real rig records)."""
+        return self.counts * self.m_per_count
+
     def datasets(self) -> dict[str, Array]:
-        """The per-tick datasets of the run file (docs/simulator.md lists their units)."""
+        """The per-tick datasets of the run file, named as in the runtime's schema (docs/simulator.md).
+
+        ``position`` and ``state`` follow the runtime: measured positions and the
+        controller's estimate; the simulator adds the truth (``true_position``,
+        ``true_state``) and ``voltage_motor``, the voltage at the motor terminals.
+        """
         return {
             "time": self.time_s,
-            "position": self.position,
-            "state": self.state,
-            "reference": np.column_stack([self.reference, self.reference]),
-            "voltage": self.voltage,
-            "voltage_cmd": self.voltage_cmd,
-            "sliding": self.sliding,
             "counts": self.counts,
-            "state_est": self.state_est,
-            "smc_term": self.smc,
-            "feedback_term": self.feedback,
-            "voltage_out": self.voltage_out,
+            "position": self.measured_position,
+            "state": self.state_est,
+            "reference": np.column_stack([self.reference, self.reference]),
+            "voltage": self.voltage_out,
+            "voltage_cmd": self.voltage_cmd,
+            "feedback": self.feedback,
+            "smc": self.smc,
+            "sliding": self.sliding,
             "saturated": self.saturated.astype(np.uint8),
             "smc_active": self.smc_active.astype(np.uint8),
+            "true_position": self.position,
+            "true_state": self.state,
+            "voltage_motor": self.voltage,
         }
 
     def metrics(self, reference_m: float | None = None) -> dict[str, Any]:
@@ -174,7 +186,7 @@ def simulate(
     est, ctl = stack.estimator, stack.controller
     rec = np.zeros((n_ticks, R_SIZE))
     run_kernel(
-        x, aux, vbuf, phi, gam, par, n_sub, stack.spec.m_per_count, noise, bool(ideal),
+        x, aux, vbuf, phi, gam, par, n_sub, settings.encoder_m_per_count, noise, bool(ideal),
         est.kind, est.est_state, est.est_par, est.est_mat, ctl.state, ctl.params, refs, rec,
     )  # fmt: skip
     o = R_OUT
@@ -193,4 +205,5 @@ def simulate(
         saturated=rec[:, o + ck.OUT_SATURATED] > 0.5,
         smc_active=rec[:, o + ck.OUT_SMC_ACTIVE] > 0.5,
         final_state=x[:4].copy(),
+        m_per_count=stack.spec.m_per_count,
     )
