@@ -1,11 +1,50 @@
-"""`rig serve`: placeholder until its issue lands."""
+"""`rig serve`: the controller process, the REST API and dashboard (uvicorn), and the viser 3D view.
+
+Loopback by default. Any other ``--host`` needs a token (``--token`` or
+``RIG_TOKEN``), and every request that changes anything must then carry
+``Authorization: Bearer <token>``. Ctrl-C or SIGTERM: 0 V, the current run
+closed as ``stopped``, and everything ends within a few seconds.
+"""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add the `serve` subcommand (not yet implemented)."""
-    p = sub.add_parser("serve", help="(not implemented yet)")
-    p.set_defaults(func=lambda args: print("rig serve: not implemented yet") or 2)
+    """Add the `serve` subcommand."""
+    p = sub.add_parser(
+        "serve",
+        help="serve the dashboard, the REST API and the 3D view of the rig",
+        description="Start the controller process, the REST API with the operator page, and the viser 3D view.",
+    )
+    p.add_argument("--backend", choices=("sim", "serial"), default="sim", help="rig backend (default: sim)")
+    p.add_argument("--device", default=None, help="serial device of the DAQ (for --backend serial), e.g. /dev/ttyACM0")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: 127.0.0.1, loopback)")
+    p.add_argument("--port", type=int, default=8000, help="HTTP port of the API and dashboard (default: 8000)")
+    p.add_argument("--viser-port", type=int, default=8081, help="port of the viser 3D view (default: 8081)")
+    p.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="runs directory of the HDF5 files (default: runs)")
+    p.add_argument("--token", default=None, help="bearer token required to change anything (default: $RIG_TOKEN)")
+    p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default: 1000)")
+    p.add_argument("--config", default=None, help="TOML file of plant/design/uncertainty overrides")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from rig.params import load_config
+    from server.serving import ServeOptions, serve
+
+    options = ServeOptions(
+        backend=args.backend,
+        device=args.device,
+        host=args.host,
+        port=args.port,
+        viser_port=None if args.no_viser else args.viser_port,
+        runs_dir=args.runs,
+        token=args.token,
+        rate_hz=args.rate,
+        config=load_config(args.config) if args.config else None,
+    )
+    return serve(options)

@@ -1,0 +1,1 @@
+"""REST and WebSocket routes of the server, one module per topic."""

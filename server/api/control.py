@@ -1,0 +1,115 @@
+"""Routes that read or change the rig's state: status, maneuvers, stop, e-stop, reset."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, HTTPException, Request, status
+
+from server.auth import require_token
+from server.models import CommandAnswer, ErrorAnswer, ManeuverRequest, RunCreated, ServerInfo, Status
+from server.rig_service import CommandRefused, RigService
+
+router = APIRouter(prefix="/api", tags=["rig"])
+
+#: HTTP status for each refusal code of the controller process.
+REFUSAL_STATUS: dict[str, int] = {
+    "busy": status.HTTP_409_CONFLICT,
+    "faulted": status.HTTP_503_SERVICE_UNAVAILABLE,
+    "invalid": status.HTTP_422_UNPROCESSABLE_CONTENT,
+    "unavailable": status.HTTP_503_SERVICE_UNAVAILABLE,
+}
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorAnswer, "description": "A token is required and was missing or wrong."},
+    409: {"model": ErrorAnswer, "description": "A maneuver is already running."},
+    422: {"model": ErrorAnswer, "description": "A field is out of its limits or malformed."},
+    503: {"model": ErrorAnswer, "description": "The rig is faulted (reset first) or the controller is down."},
+}
+
+
+def service_of(request: Request) -> RigService:
+    """The app's :class:`RigService`."""
+    return request.app.state.service
+
+
+def refusal_to_http(exc: CommandRefused) -> HTTPException:
+    """The HTTP error for a refused command."""
+    return HTTPException(status_code=REFUSAL_STATUS.get(exc.code, 503), detail=exc.message)
+
+
+@router.get("/status", response_model=Status, responses={503: _ERRORS[503]})
+def get_status(request: Request) -> dict[str, Any]:
+    """The rig's state: idle, running or faulted, with loop statistics and link counters."""
+    try:
+        return service_of(request).status()
+    except CommandRefused as exc:
+        raise refusal_to_http(exc) from exc
+
+
+@router.get("/info", response_model=ServerInfo)
+def get_info(request: Request) -> ServerInfo:
+    """Ports and limits of this server (for the operator page)."""
+    return ServerInfo(
+        viser_port=request.app.state.viser_port,
+        backend=service_of(request).backend,
+        token_required=request.app.state.token_guard.required,
+    )
+
+
+@router.post(
+    "/maneuvers",
+    status_code=status.HTTP_201_CREATED,
+    response_model=RunCreated,
+    dependencies=[Depends(require_token)],
+    responses={k: _ERRORS[k] for k in (401, 409, 422, 503)},
+)
+def post_maneuver(body: ManeuverRequest, request: Request) -> RunCreated:
+    """Start a maneuver; answers the id of the run being recorded."""
+    try:
+        run_id = service_of(request).start_maneuver(body.to_params())
+    except CommandRefused as exc:
+        raise refusal_to_http(exc) from exc
+    return RunCreated(run_id=run_id)
+
+
+def _command(request: Request, op: str) -> dict[str, Any]:
+    service = service_of(request)
+    try:
+        reply = getattr(service, op)()
+    except CommandRefused as exc:
+        raise refusal_to_http(exc) from exc
+    return {k: v for k, v in reply.items() if k != "code"}
+
+
+@router.post(
+    "/stop",
+    response_model=CommandAnswer,
+    dependencies=[Depends(require_token)],
+    responses={k: _ERRORS[k] for k in (401, 422, 503)},
+)
+def post_stop(request: Request) -> dict[str, Any]:
+    """End the current run (closed as stopped); the rig goes to 0 V."""
+    return _command(request, "stop")
+
+
+@router.post(
+    "/estop",
+    response_model=CommandAnswer,
+    dependencies=[Depends(require_token)],
+    responses={k: _ERRORS[k] for k in (401, 422, 503)},
+)
+def post_estop(request: Request) -> dict[str, Any]:
+    """Emergency stop: 0 V at once; the fault stays latched until reset."""
+    return _command(request, "estop")
+
+
+@router.post(
+    "/reset",
+    response_model=CommandAnswer,
+    dependencies=[Depends(require_token)],
+    responses={k: _ERRORS[k] for k in (401, 409, 422, 503)},
+)
+def post_reset(request: Request) -> dict[str, Any]:
+    """Clear a latched fault."""
+    return _command(request, "reset")

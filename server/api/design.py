@@ -1,0 +1,54 @@
+"""``POST /api/design``: a robust ALQR design by LMI (eq. 13) and its analysis, as ``rig design --json``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, HTTPException, status
+
+from rig.errors import DesignNotCertifiedError, RigInputError
+from rig.params import Config
+from server.auth import require_token
+from server.models import DesignRequest, ErrorAnswer
+
+router = APIRouter(prefix="/api", tags=["design"])
+
+
+def run_design(body: DesignRequest) -> dict[str, Any]:
+    """The design's ``to_dict()`` merged with the analysis of its gain (the ``rig design --json`` keys)."""
+    from rig.design.analysis import analyze_gain
+    from rig.design.lmi import design_lmi
+
+    config = Config().with_uncertainty("K_s", body.ks_min, body.ks_max)
+    result = design_lmi(config, solver=body.solver, u_max=body.u_max, eps=body.eps, alpha=body.alpha, form=body.form)
+    analysis = analyze_gain(result.K, config, P_scaled=result.P_scaled, scaling=result.scaling, quadratic=False)
+    if not analysis.stable_everywhere:
+        raise DesignNotCertifiedError(
+            f"the certified gain has a closed-loop pole at Re = {analysis.max_real_pole:.3g} 1/s inside "
+            f"K_s in [{body.ks_min}, {body.ks_max}] N/m"
+        )
+    out = analysis.to_dict()
+    out.pop("quadratic_stability", None)
+    design = result.to_dict()
+    out.update(design)
+    out["certified"] = bool(result.certified and analysis.certified)
+    out["quadratically_stable"] = out["certified"]
+    out["uncertainty"] = config.to_dict()["uncertainty"]
+    return out
+
+
+@router.post(
+    "/design",
+    dependencies=[Depends(require_token)],
+    responses={
+        401: {"model": ErrorAnswer, "description": "A token is required and was missing or wrong."},
+        422: {"model": ErrorAnswer, "description": "Bad parameters, or the design could not be certified."},
+    },
+)
+def post_design(body: DesignRequest) -> dict[str, Any]:
+    """Design the gain for the given spring-constant interval (N/m); answers K (for u = -K x), cost,
+    solver status and time, certificate, pole sweep and margins per vertex."""
+    try:
+        return run_design(body)
+    except (DesignNotCertifiedError, RigInputError) as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from exc

@@ -1,0 +1,200 @@
+"""Stored runs: the listing, one run, its decimated data, and its HDF5 file (via :mod:`rig.runs`).
+
+A run that is still being written is listed as ``running`` (HDF5's lock makes
+a second open fail); its data and file are answered 409 until it has ended.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from fastapi import APIRouter, HTTPException, Query, Request, status
+from fastapi.responses import FileResponse
+
+from rig import runs as rig_runs
+from rig.errors import RigInputError
+from server.models import ErrorAnswer, RunData, RunSummary
+
+router = APIRouter(prefix="/api/runs", tags=["runs"])
+
+#: Largest max_points a client may ask for.
+MAX_POINTS_LIMIT: int = 100_000
+#: Root attributes shown in the listing besides what rig.runs lists (gain and controller settings).
+LISTED_ATTRS: tuple[str, ...] = ("gain", "gain_name", "smc", "controller", "maneuver", "reference")
+
+_NOT_FOUND = {"model": ErrorAnswer, "description": "No such run."}
+_BUSY = {"model": ErrorAnswer, "description": "The run is still being written."}
+
+#: What a run id may look like (no paths: ids only name files in the runs directory).
+_RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+
+_attr_cache: dict[tuple[str, float], dict[str, Any]] = {}
+_attr_cache_lock = threading.Lock()
+
+
+def _runs_dir(request: Request) -> Path:
+    return request.app.state.runs_dir
+
+
+def _listed_attrs(info: rig_runs.RunInfo) -> dict[str, Any]:
+    """A few root attributes of a finished run (gain, controller), cached by file and mtime."""
+    if info.status in ("running", "unreadable"):
+        return {}
+    try:
+        key = (str(info.path), info.path.stat().st_mtime)
+    except OSError:
+        return {}
+    with _attr_cache_lock:
+        if key in _attr_cache:
+            return _attr_cache[key]
+    out: dict[str, Any] = {}
+    try:
+        with h5py.File(info.path, "r") as h5:
+            for name in LISTED_ATTRS:
+                if name in h5.attrs:
+                    out[name] = _attr_json(h5.attrs[name])
+    except (OSError, ValueError):
+        return {}
+    with _attr_cache_lock:
+        _attr_cache[key] = out
+    return out
+
+
+def _attr_json(value: Any) -> Any:
+    if isinstance(value, bytes):
+        value = value.decode(errors="replace")
+    if isinstance(value, str) and value[:1] in ("{", "["):
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _summary(info: rig_runs.RunInfo) -> dict[str, Any]:
+    out = info.to_dict()
+    out["file"] = info.path.name
+    out.update({k: v for k, v in _listed_attrs(info).items() if k not in out})
+    return _finite(out)
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN: non-finite floats become None (recursively)."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _find(request: Request, run_id: str) -> Path:
+    if not _RUN_ID.fullmatch(run_id) or run_id.endswith(".h5"):
+        raise HTTPException(
+            status_code=status.HTTP_404_NOT_FOUND, detail=f"no run {run_id!r}: give an id from /api/runs"
+        )
+    try:
+        return rig_runs.run_path(_runs_dir(request), run_id)
+    except RigInputError as exc:
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail=str(exc)) from exc
+
+
+def _open(path: Path) -> rig_runs.RunData:
+    info = rig_runs.run_info(path)
+    if info.status == "running":
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {path.stem} is still being written; try when it has ended")
+    try:
+        return rig_runs.open_run(path)
+    except RigInputError as exc:
+        code = status.HTTP_409_CONFLICT if "being written" in str(exc) else status.HTTP_422_UNPROCESSABLE_CONTENT
+        raise HTTPException(status_code=code, detail=str(exc)) from exc
+
+
+@router.get("", response_model=list[RunSummary])
+def list_stored_runs(request: Request) -> list[dict[str, Any]]:
+    """Stored runs, newest first: run_id, status (running while being written), times and metrics."""
+    return [_summary(info) for info in rig_runs.list_runs(_runs_dir(request))]
+
+
+@router.get("/{run_id}", response_model=RunSummary, responses={404: _NOT_FOUND})
+def get_run(run_id: str, request: Request) -> dict[str, Any]:
+    """One run: its metadata (root attributes), metrics and link counters."""
+    path = _find(request, run_id)
+    info = rig_runs.run_info(path)
+    if info.status in ("running", "unreadable"):
+        return _summary(info)
+    try:
+        run = rig_runs.open_run(path)
+    except RigInputError:
+        return _summary(info)
+    detail = rig_runs.summary(run)
+    detail["file"] = path.name
+    return _finite(detail)
+
+
+def _column(data: dict[str, np.ndarray], name: str, index: int | None) -> np.ndarray | None:
+    if name not in data:
+        return None
+    arr = np.asarray(data[name], dtype=float)
+    if index is None:
+        return arr if arr.ndim == 1 else arr[:, 0]
+    return arr[:, index] if arr.ndim == 2 and arr.shape[1] > index else None
+
+
+@router.get("/{run_id}/data", response_model=RunData, responses={404: _NOT_FOUND, 409: _BUSY})
+def get_run_data(
+    run_id: str,
+    request: Request,
+    max_points: int = Query(2000, ge=2, le=MAX_POINTS_LIMIT, description="Most points per array returned."),
+) -> dict[str, Any]:
+    """The run's per-tick data (s, m, V), decimated by a stride to at most ``max_points`` points."""
+    run = _open(_find(request, run_id))
+    d = run.data
+    time_s = _column(d, "time", None)
+    if time_s is None:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"run {run_id} has no per-tick data")
+    n = len(time_s)
+    stride = max(1, -(-n // max_points))
+    columns = {
+        "t": time_s,
+        "x_ac": _column(d, "position", 0),
+        "x_pc": _column(d, "position", 1),
+        "reference": _column(d, "reference", 0),
+        "voltage": _column(d, "voltage", None),
+        "sliding": _column(d, "sliding", None),
+    }
+    out: dict[str, Any] = {"run_id": run.run_id, "n_samples": n, "stride": stride}
+    for key, arr in columns.items():
+        if arr is None:
+            out[key] = None if key == "sliding" else [None] * len(range(0, n, stride))
+        else:
+            out[key] = _finite(arr[::stride].tolist())
+    return out
+
+
+@router.get(
+    "/{run_id}/file",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"application/x-hdf5": {}}, "description": "The HDF5 file."},
+        404: _NOT_FOUND,
+        409: _BUSY,
+    },
+)
+def get_run_file(run_id: str, request: Request) -> FileResponse:
+    """The run's HDF5 file, as stored (refused while it is still being written)."""
+    path = _find(request, run_id)
+    if rig_runs.run_info(path).status == "running":
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {path.stem} is still being written; try when it has ended")
+    return FileResponse(path, media_type="application/x-hdf5", filename=path.name)

@@ -1,0 +1,251 @@
+"""Pydantic models of the REST API: request bodies with physical bounds, and the answers.
+
+Every number carries its SI unit in its description. Bounds that are physical
+limits of the rig (travel, voltage) are enforced here, so a request outside them
+is answered 422 with a message naming the field before anything reaches the
+controller process (which checks them again: the safety supervisor has the last word).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from rig.params import DEFAULT_TRAVEL_LIMIT_M
+
+#: Largest |reference| a maneuver may ask for, m (Quanser's lab travel limit).
+MAX_REFERENCE_M: float = DEFAULT_TRAVEL_LIMIT_M
+#: Longest maneuver the server accepts, s.
+MAX_DURATION_S: float = 600.0
+#: Widest admissible band inside which the switching term is turned off, m.
+MAX_SMC_BAND_M: float = 0.05
+#: Voltage limit of the amplifier, V.
+VOLTAGE_LIMIT_V: float = 6.0
+#: Settling band drawn on the position plot, m (the paper's +-3 mm).
+SETTLING_BAND_M: float = 0.003
+#: Allowed named gains; otherwise four numbers for u = -K x.
+GAIN_NAMES: tuple[str, ...] = ("lmi", "lqr", "paper")
+#: Allowed named sliding surfaces; otherwise four numbers.
+XI_NAMES: tuple[str, ...] = ("matched", "paper")
+
+
+def _four_finite(values: list[float], field_name: str) -> list[float]:
+    if len(values) != 4:
+        raise ValueError(f"{field_name} must have exactly 4 numbers, got {len(values)}")
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{field_name} must be finite numbers")
+    return [float(v) for v in values]
+
+
+class SequenceStep(BaseModel):
+    """One step of a sequence maneuver."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    reference: float = Field(
+        ...,
+        ge=-MAX_REFERENCE_M,
+        le=MAX_REFERENCE_M,
+        description="Reference for both carts, m (within the travel limit).",
+    )
+    dwell: float = Field(..., gt=0.0, le=MAX_DURATION_S, description="How long this reference is held, s.")
+
+
+class ManeuverRequest(BaseModel):
+    """A maneuver to run: a step of both carts to ``reference``, held for ``duration``.
+
+    With ``sequence`` it is a sequence of steps instead (each reference held for its dwell
+    time; the duration is then their sum and ``duration`` is ignored).
+    """
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"reference": 0.1, "duration": 8.0, "gain": "lmi", "smc": True}]},
+    )
+
+    reference: float = Field(
+        0.1,
+        ge=-MAX_REFERENCE_M,
+        le=MAX_REFERENCE_M,
+        description=f"Step reference for both carts, m; |reference| <= {MAX_REFERENCE_M} m (travel limit).",
+    )
+    duration: float = Field(
+        8.0, gt=0.0, le=MAX_DURATION_S, description=f"Length of the run, s; 0 < duration <= {MAX_DURATION_S} s."
+    )
+    gain: str | list[float] = Field(
+        "lmi",
+        description="Feedback gain for u = -K x: 'lmi', 'lqr', 'paper', or four numbers "
+        "[V/m, V/m, V s/m, V s/m] (a list or 'K1,K2,K3,K4').",
+    )
+    smc: bool = Field(True, description="Add the sliding-mode switching term (eq. 25).")
+    xi: str | list[float] = Field(
+        "matched", description="Sliding surface row vector: 'matched', 'paper', or four numbers [1/m, 1/m, s/m, s/m]."
+    )
+    smc_band: float | None = Field(
+        None,
+        ge=0.0,
+        le=MAX_SMC_BAND_M,
+        description=f"Admissible band, m: the switching term is off while |error| < band; null = always on; "
+        f"0 <= band <= {MAX_SMC_BAND_M} m.",
+    )
+    estimator: Literal["derivative", "kalman"] = Field(
+        "derivative", description="Velocity estimator: filtered derivative or steady-state Kalman."
+    )
+    sequence: list[SequenceStep] | None = Field(
+        None, min_length=1, max_length=50, description="Optional sequence of steps (reference m, dwell s)."
+    )
+
+    @field_validator("gain")
+    @classmethod
+    def _check_gain(cls, value: str | list[float]) -> str | list[float]:
+        if isinstance(value, list):
+            return _four_finite(value, "gain")
+        text = value.strip()
+        if text in GAIN_NAMES:
+            return text
+        parts = text.split(",")
+        try:
+            numbers = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(
+                f"gain must be one of {', '.join(GAIN_NAMES)} or four numbers K1,K2,K3,K4, got {value!r}"
+            ) from None
+        return _four_finite(numbers, "gain")
+
+    @field_validator("xi")
+    @classmethod
+    def _check_xi(cls, value: str | list[float]) -> str | list[float]:
+        if isinstance(value, list):
+            return _four_finite(value, "xi")
+        text = value.strip()
+        if text in XI_NAMES:
+            return text
+        try:
+            numbers = [float(p) for p in text.split(",")]
+        except ValueError:
+            raise ValueError(f"xi must be one of {', '.join(XI_NAMES)} or four numbers, got {value!r}") from None
+        return _four_finite(numbers, "xi")
+
+    @model_validator(mode="after")
+    def _check_sequence_duration(self) -> ManeuverRequest:
+        if self.sequence is not None and sum(s.dwell for s in self.sequence) > MAX_DURATION_S:
+            raise ValueError(f"sequence: the dwell times add up to more than {MAX_DURATION_S} s")
+        return self
+
+    def to_params(self) -> dict[str, Any]:
+        """The keyword arguments of the controller process's ``start`` op."""
+        params: dict[str, Any] = {
+            "reference": self.reference,
+            "duration": self.duration,
+            "gain": self.gain,
+            "smc": self.smc,
+            "xi": self.xi,
+            "smc_band": self.smc_band,
+            "estimator": self.estimator,
+        }
+        if self.sequence is not None:
+            params["sequence"] = [[s.reference, s.dwell] for s in self.sequence]
+            params["duration"] = sum(s.dwell for s in self.sequence)
+        return params
+
+
+class RunCreated(BaseModel):
+    """The answer to a started maneuver."""
+
+    run_id: str = Field(..., description="Id of the run being recorded (also the HDF5 file's stem).")
+
+
+class CommandAnswer(BaseModel):
+    """The answer to stop, e-stop and reset."""
+
+    model_config = ConfigDict(extra="allow")
+
+    ok: bool = Field(..., description="Whether the controller process did it.")
+    state: str | None = Field(None, description="State after the command: idle, running or faulted.")
+    error: str | None = Field(None, description="Why not, when ok is false.")
+
+
+class ErrorAnswer(BaseModel):
+    """Every 4xx/5xx answer of the API: a message, and FastAPI's list of field errors for 422."""
+
+    model_config = ConfigDict(extra="allow")
+
+    detail: Any = Field(..., description="A message, or a list of field errors for 422.")
+    message: str | None = Field(None, description="One line naming what was wrong.")
+
+
+class Status(BaseModel):
+    """The rig's state as the controller process reports it."""
+
+    model_config = ConfigDict(extra="allow")
+
+    state: Literal["idle", "running", "faulted"] = Field(..., description="idle, running or faulted.")
+    backend: str = Field(..., description="Backend kind: sim or serial.")
+    rate_hz: float | None = Field(None, description="Control rate, Hz.")
+    armed: bool = Field(False, description="Whether the output stage is powered.")
+    fault_reason: str | None = Field(None, description="Why the rig is faulted, or null.")
+    run_id: str | None = Field(None, description="Id of the run being recorded, or null.")
+    loop: dict[str, Any] = Field(default_factory=dict, description="Loop statistics (lateness s, overruns, ...).")
+    link: dict[str, Any] = Field(default_factory=dict, description="Link counters (frames, CRC errors, gaps, ...).")
+    controller_pid: int | None = Field(None, description="Process id of the controller process.")
+
+
+class ServerInfo(BaseModel):
+    """What the operator page needs to know about this server: ports and limits."""
+
+    viser_port: int | None = Field(None, description="Port of the viser 3D view on this host, or null if off.")
+    backend: str = Field(..., description="Backend kind: sim or serial.")
+    token_required: bool = Field(..., description="Whether POST requests need 'Authorization: Bearer <token>'.")
+    travel_limit_m: float = Field(MAX_REFERENCE_M, description="Largest |reference|, m.")
+    voltage_limit_v: float = Field(VOLTAGE_LIMIT_V, description="Amplifier voltage limit, V.")
+    settling_band_m: float = Field(SETTLING_BAND_M, description="Settling band drawn around the reference, m.")
+    max_duration_s: float = Field(MAX_DURATION_S, description="Longest maneuver, s.")
+    max_smc_band_m: float = Field(MAX_SMC_BAND_M, description="Widest SMC band, m.")
+
+
+class RunSummary(BaseModel):
+    """One stored run in the listing."""
+
+    model_config = ConfigDict(extra="allow")
+
+    run_id: str = Field(..., description="Run id (the HDF5 file's stem).")
+    status: str = Field(..., description="running, completed, stopped, faulted or interrupted.")
+    metrics: dict[str, Any] | None = Field(None, description="Step metrics (s, m, V) once the run has ended.")
+
+
+class RunData(BaseModel):
+    """A run's per-tick data, decimated to at most ``max_points`` points."""
+
+    run_id: str = Field(..., description="Run id.")
+    n_samples: int = Field(..., description="Number of ticks in the file.")
+    stride: int = Field(..., description="Every stride-th tick is returned.")
+    t: list[float] = Field(..., description="Time since the start, s.")
+    x_ac: list[float] = Field(..., description="Active cart position, m.")
+    x_pc: list[float] = Field(..., description="Passive cart position, m.")
+    reference: list[float] = Field(..., description="Reference, m.")
+    voltage: list[float] = Field(..., description="Commanded voltage, V.")
+    sliding: list[float] | None = Field(None, description="Sliding variable (eq. 24), or null if not stored.")
+
+
+class DesignRequest(BaseModel):
+    """A robust ALQR design by LMI (eq. 13) over an uncertain spring constant."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    ks_min: float = Field(135.0, gt=0.0, le=1e5, description="Lower bound of the spring constant, N/m.")
+    ks_max: float = Field(450.0, gt=0.0, le=1e5, description="Upper bound of the spring constant, N/m.")
+    solver: Literal["CLARABEL", "SCS"] = Field("CLARABEL", description="SDP solver.")
+    u_max: float | None = Field(
+        None, gt=0.0, le=24.0, description="Input-constraint LMI: |K x(t)| <= u_max from the step, V; null = off."
+    )
+    eps: float = Field(0.1, gt=0.0, le=10.0, description="Regularisation of the initial-state weight (scaled units).")
+    alpha: float | None = Field(None, ge=0.0, le=100.0, description="Decay rate constraint, 1/s; null = off.")
+    form: Literal["robust", "amplified"] = Field("robust", description="robust, or amplified (gain scaled by 1/beta).")
+
+    @model_validator(mode="after")
+    def _check_interval(self) -> DesignRequest:
+        if self.ks_max <= self.ks_min:
+            raise ValueError(f"ks_max ({self.ks_max} N/m) must be greater than ks_min ({self.ks_min} N/m)")
+        return self

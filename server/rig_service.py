@@ -1,0 +1,233 @@
+"""The server's one way to the rig: commands to the controller process, and the live pump.
+
+:class:`RigService` wraps :class:`rig.runtime.process.ControllerClient`. The
+REST API and the viser GUI both call its methods, so both go through the same
+path (and the same safety supervisor in the controller process). A pump thread
+drains the client's sample batches and state events at :data:`PUMP_RATE_HZ`,
+merges them into one message per period for the WebSocket subscribers, and
+keeps the latest values for the viser display thread. Nothing here runs in the
+control loop, which lives in the controller process.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from server.live import LiveHub
+
+log = logging.getLogger(__name__)
+
+#: How often the pump drains the controller process and publishes one message, Hz.
+PUMP_RATE_HZ: float = 40.0
+#: At most this many samples per published message (the rest is decimated away).
+MAX_POINTS_PER_MESSAGE: int = 50
+#: The per-sample fields of a samples batch (s, m, m, m, V, sliding variable).
+SAMPLE_FIELDS: tuple[str, ...] = ("t", "x_ac", "x_pc", "reference", "voltage", "sliding")
+
+
+class ControllerLike(Protocol):
+    """What :class:`RigService` uses of ``rig.runtime.process.ControllerClient``."""
+
+    @property
+    def pid(self) -> int | None: ...
+
+    def start(self) -> None: ...
+
+    def request(self, op: str, **params: Any) -> dict[str, Any]: ...
+
+    def drain(self) -> list[dict[str, Any]]: ...
+
+    def close(self) -> None: ...
+
+
+class CommandRefused(Exception):
+    """The controller process refused a command; ``code`` is busy, faulted, invalid or unavailable."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class LatestFrame:
+    """The newest live values, for the viser view (m, m, m, V) and the state."""
+
+    t: float = 0.0
+    x_ac: float = 0.0
+    x_pc: float = 0.0
+    reference: float = 0.0
+    voltage: float = 0.0
+    state: str = "idle"
+    fault_reason: str | None = None
+    received_monotonic: float = field(default_factory=time.monotonic)
+
+
+def merge_sample_batches(batches: Iterable[dict[str, Any]], max_points: int) -> dict[str, Any] | None:
+    """One samples message from several batches, decimated to at most ``max_points`` (the newest kept)."""
+    merged: dict[str, list[float]] = {name: [] for name in SAMPLE_FIELDS}
+    extra: dict[str, Any] = {}
+    for batch in batches:
+        n = len(batch.get("t", []))
+        for name in SAMPLE_FIELDS:
+            values = batch.get(name)
+            merged[name].extend(values if values is not None else [float("nan")] * n)
+        for key, value in batch.items():
+            if key not in SAMPLE_FIELDS and key != "type":
+                extra[key] = value
+    n_total = len(merged["t"])
+    if n_total == 0:
+        return None
+    if n_total > max_points:
+        stride = -(-n_total // max_points)
+        # Keep the newest sample: index from the end.
+        indices = list(range(n_total - 1, -1, -stride))[::-1]
+        merged = {name: [values[i] for i in indices] for name, values in merged.items()}
+    message: dict[str, Any] = {"type": "samples", **extra, **merged, "n_source": n_total}
+    return message
+
+
+class RigService:
+    """Commands to the controller process and the live pump (see the module docstring)."""
+
+    def __init__(self, client: ControllerLike, backend: str, *, pump_rate_hz: float = PUMP_RATE_HZ) -> None:
+        self.client = client
+        self.backend = backend
+        self.hub = LiveHub()
+        self._pump_period_s = 1.0 / pump_rate_hz
+        self._request_lock = threading.Lock()
+        self._latest_lock = threading.Lock()
+        self._latest = LatestFrame()
+        self._stop = threading.Event()
+        self._pump: threading.Thread | None = None
+        self._closed = False
+
+    # --- lifecycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the controller process and the pump thread."""
+        self.client.start()
+        self._pump = threading.Thread(target=self._pump_loop, name="rig-live-pump", daemon=True)
+        self._pump.start()
+
+    def close(self) -> None:
+        """Stop the pump and close the controller process (0 V, the current run closed as stopped)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._pump is not None:
+            self._pump.join(timeout=2.0)
+        with self._request_lock:
+            self.client.close()
+
+    @property
+    def controller_pid(self) -> int | None:
+        """Process id of the controller process."""
+        return self.client.pid
+
+    # --- commands --------------------------------------------------------------------------
+    def _request(self, op: str, **params: Any) -> dict[str, Any]:
+        if self._closed:
+            raise CommandRefused("unavailable", "the server is shutting down")
+        try:
+            with self._request_lock:
+                reply = self.client.request(op, **params)
+        except CommandRefused:
+            raise
+        except Exception as exc:  # the process died or the pipe broke: the API answers 503
+            log.exception("controller request %s failed", op)
+            raise CommandRefused("unavailable", f"the controller process did not answer {op!r}: {exc}") from exc
+        if not reply.get("ok", False):
+            code = reply.get("code") or "invalid"
+            raise CommandRefused(str(code), str(reply.get("error") or f"{op} was refused"))
+        return reply
+
+    def status(self) -> dict[str, Any]:
+        """The controller's status, with ``backend`` and ``controller_pid`` filled in."""
+        reply = self._request("status")
+        out = {k: v for k, v in reply.items() if k not in ("ok", "error", "code")}
+        out.setdefault("backend", self.backend)
+        out["controller_pid"] = self.controller_pid
+        return out
+
+    def start_maneuver(self, params: dict[str, Any]) -> str:
+        """Start a maneuver (params as the ``start`` op takes them); returns the run id."""
+        reply = self._request("start", **params)
+        run_id = reply.get("run_id")
+        if not run_id:
+            raise CommandRefused("unavailable", "the controller process started no run")
+        return str(run_id)
+
+    def stop(self) -> dict[str, Any]:
+        """End the current run (closed as stopped), 0 V."""
+        return self._request("stop")
+
+    def estop(self) -> dict[str, Any]:
+        """Emergency stop: 0 V at once, fault latched until reset."""
+        return self._request("estop")
+
+    def reset(self) -> dict[str, Any]:
+        """Clear a latched fault."""
+        return self._request("reset")
+
+    # --- live --------------------------------------------------------------------------------
+    def latest(self) -> LatestFrame:
+        """A copy of the newest live values."""
+        with self._latest_lock:
+            return LatestFrame(**self._latest.__dict__)
+
+    def _pump_loop(self) -> None:
+        next_deadline = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._pump_once()
+            except Exception:  # keep pumping: a bad batch must not end the live stream
+                log.exception("live pump failed once")
+            next_deadline += self._pump_period_s
+            delay = next_deadline - time.monotonic()
+            if delay < 0:
+                next_deadline = time.monotonic()
+                delay = 0.0
+            self._stop.wait(delay)
+
+    def _pump_once(self) -> None:
+        items = self.client.drain()
+        if not items:
+            return
+        sample_batches = [item for item in items if item.get("type") == "samples"]
+        events = [item for item in items if item.get("type") != "samples"]
+        message = merge_sample_batches(sample_batches, MAX_POINTS_PER_MESSAGE)
+        if message is not None:
+            message["sent_unix"] = time.time()
+            self._remember_samples(message)
+            self.hub.publish(message)
+        for event in events:
+            if event.get("type") == "state":
+                self._remember_state(event)
+            self.hub.publish(event)
+
+    def _remember_samples(self, message: dict[str, Any]) -> None:
+        def last(name: str) -> float:
+            values = message.get(name) or [0.0]
+            value = values[-1]
+            return float(value) if value is not None else 0.0
+
+        with self._latest_lock:
+            self._latest.t = last("t")
+            self._latest.x_ac = last("x_ac")
+            self._latest.x_pc = last("x_pc")
+            self._latest.reference = last("reference")
+            self._latest.voltage = last("voltage")
+            self._latest.received_monotonic = time.monotonic()
+
+    def _remember_state(self, event: dict[str, Any]) -> None:
+        with self._latest_lock:
+            state = event.get("state")
+            if isinstance(state, str):
+                self._latest.state = state
+            self._latest.fault_reason = event.get("fault_reason") or event.get("reason")
