@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 from typing import TYPE_CHECKING, Any
 
 from rig.errors import DesignNotCertifiedError, RigInputError
@@ -18,6 +19,8 @@ if TYPE_CHECKING:
     from rig.design.analysis import Analysis
     from rig.params import Config
 
+_NUMBER = r"-?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?"
+_NEGATIVE_NUMBERS = re.compile(rf"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?(,\s*{_NUMBER})*,?$")
 _GAIN_UNITS = ("V/m", "V/m", "V s/m", "V s/m")
 _STATE_UNITS = ("m", "m", "m/s", "m/s")
 _PARAM_UNITS = {"K_s": "N/m", "m_ac": "kg", "m_pc": "kg", "b_c": "N s/m", "b_r": "N s/m", "R_m": "ohm", "r_mp": "m"}
@@ -61,6 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     a.add_argument(
         "--max-condition", type=float, default=1e6, help="condition-number bound of the common P (default 1e6)"
     )
+    # argparse takes "-78.1,91.3,..." and "-1e-3" for unknown options; let the gain's
+    # numbers (plain, exponent, or comma-separated) through as values.
+    a._negative_number_matcher = _NEGATIVE_NUMBERS
     a.set_defaults(func=_run_analyze)
 
 
