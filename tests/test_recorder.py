@@ -85,7 +85,8 @@ WRITER = textwrap.dedent(
     rec.record_from(ring, flush_interval_s=0.1)
     k = 0
     while True:
-        ring.push((k * 1e-3, k, (k, k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 0.0, 0.0, 0.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0))
+        row = (k * 1e-3, k, (k, k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 0.0, 0.0, 0.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0)
+        ring.push(row)
         k += 1
         if k == 2000:
             time.sleep(0.5)  # several flushes
@@ -115,7 +116,7 @@ def writer_process(tmp_path: Path):  # type: ignore[no-untyped-def]
 
 
 def test_a_locked_file_is_listed_as_running_and_never_breaks_listing(writer_process, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    proc, path = writer_process
+    _proc, path = writer_process
     (tmp_path / "garbage.h5").write_bytes(b"not an hdf5 file")
     infos = {r.path.name: r for r in list_runs(tmp_path)}
     assert infos[path.name].status == "running"

@@ -23,9 +23,26 @@ def _step_run(runs: Path, run_id: str, status: str = "completed") -> Path:
     t = np.arange(0, 4.0, 1e-3)
     x = 0.1 * (1 - np.exp(-t / 0.3))
     for k in range(len(t)):
+        c = round(x[k] / 22.7485e-6)
         ring.push(
-            (t[k], k, (round(x[k] / 22.7485e-6),) * 2, (x[k], x[k]), (x[k], x[k], 0.0, 0.0), (0.1, 0.1))
-            + (1.0, 1.0, 1.0, 0.0, 0.0, 0, 1, 0, 1e-6, 3e-6)
+            (
+                t[k],
+                k,
+                (c, c),
+                (x[k], x[k]),
+                (x[k], x[k], 0.0, 0.0),
+                (0.1, 0.1),
+                1.0,
+                1.0,
+                1.0,
+                0.0,
+                0.0,
+                0,
+                1,
+                0,
+                1e-6,
+                3e-6,
+            )
         )
     rec.append_rows(ring.read_since(0)[0])
     return rec.close(status, fault_reason="speed limit: test" if status == "faulted" else None, link={"seq_gaps": 2})
