@@ -85,7 +85,7 @@ def test_delay_margin_is_where_a_delay_destabilises(paper_analysis) -> None:
     for factor, stable in ((0.95, True), (1.05, False)):
         num, den = control.pade(factor * dm, 16)
         closed = control.feedback(loop * control.tf(num, den), 1)
-        assert (np.max(np.real(control.poles(closed))) < 0) is stable
+        assert bool(np.max(np.real(control.poles(closed))) < 0) == stable
 
 
 def test_lmi_gain_keeps_stability_for_large_loop_gain_and_has_good_phase_margin(lmi_design) -> None:
