@@ -1,11 +1,102 @@
-"""`rig emulate`: placeholder until its issue lands."""
+"""`rig emulate`: a DAQ emulator on a pseudo-terminal (``docs/protocol.md``, ``rig.hal.emulator``).
+
+The first line on stdout is the device path alone (e.g. ``/dev/pts/7``), flushed,
+so a script can read it and open the port. Events (watchdog trips, stalls, the
+disconnect) go to stderr as they happen. On exit (SIGINT, SIGTERM, or after a
+``--disconnect-at`` once the output is at 0 V) it logs the watchdog trips and
+the counters to stderr, and prints one JSON summary line on stdout.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
+import sys
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add the `emulate` subcommand (not yet implemented)."""
-    p = sub.add_parser("emulate", help="(not implemented yet)")
-    p.set_defaults(func=lambda args: print("rig emulate: not implemented yet") or 2)
+    """Add the `emulate` subcommand."""
+    p = sub.add_parser(
+        "emulate",
+        help="run a DAQ emulator on a pseudo-terminal (prints the device path first)",
+        description="Emulate the serial DAQ on a pseudo-terminal; its plant is the simulator's.",
+    )
+    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="initial sample rate, Hz (default 1000)")
+    p.add_argument(
+        "--watchdog-ms", type=float, default=50.0, metavar="MS", help="initial device watchdog, ms (default 50)"
+    )
+    p.add_argument("--drop", type=float, default=0.0, metavar="P", help="drop each frame with probability P")
+    p.add_argument("--corrupt", type=float, default=0.0, metavar="P", help="corrupt each frame with probability P")
+    p.add_argument("--delay-ms", type=float, default=0.0, metavar="D", help="delay device->host frames by D ms")
+    p.add_argument("--stall-at", type=float, default=None, metavar="T", help="stall the firmware at device time T s")
+    p.add_argument("--stall-ms", type=float, default=0.0, metavar="D", help="length of the stall, ms")
+    p.add_argument(
+        "--disconnect-at", type=float, default=None, metavar="T", help="close the pty at device time T s (unplug)"
+    )
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the plant and of the fault injection")
+    p.add_argument("--config", metavar="F", default=None, help="TOML config with [plant] (as for rig simulate)")
+    p.add_argument("--ks", type=float, default=None, metavar="N_PER_M", help="spring constant of the plant, N/m")
+    p.add_argument("--friction", choices=("on", "off"), default="on", help="Coulomb friction/stiction (default on)")
+    p.add_argument("--ideal", action="store_true", help="linear plant: no friction, noise, saturation, delay")
+    p.set_defaults(func=run_emulate)
+
+
+def _log(message: str) -> None:
+    sys.stderr.write(f"rig emulate: {message}\n")
+    sys.stderr.flush()
+
+
+def run_emulate(args: argparse.Namespace) -> int:
+    """Run the emulator until a signal (or the end of a disconnect); returns the exit status."""
+    from rig.commands.maneuver_args import config_from_args, sim_plant_from_args, sim_settings_from_args
+    from rig.hal.emulator import DaqEmulator, FaultInjection
+
+    faults = FaultInjection(
+        drop=args.drop,
+        corrupt=args.corrupt,
+        delay_ms=args.delay_ms,
+        stall_at_s=args.stall_at,
+        stall_ms=args.stall_ms,
+        disconnect_at_s=args.disconnect_at,
+    )
+    config = config_from_args(args)
+    emulator = DaqEmulator(
+        sim_plant_from_args(args, config),
+        sim_settings_from_args(args),
+        rate_hz=args.rate,
+        watchdog_ms=args.watchdog_ms,
+        faults=faults,
+        seed=args.seed,
+        log=_log,
+    )
+    sys.stdout.write(emulator.device_path + "\n")
+    sys.stdout.flush()
+
+    def _stop(signum: int, _frame: Any) -> None:
+        emulator.request_stop()
+
+    previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = emulator.run()
+    finally:
+        emulator.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    data = summary.as_dict()
+    trips = data["watchdog_trips"]
+    if trips:
+        for trip in trips:
+            _log(
+                f"watchdog trip at device time {trip['device_time_s']:.4f} s, "
+                f"{trip['since_last_command_ms']:.1f} ms after the last valid command; output {trip['output_v']} V"
+            )
+    else:
+        _log("watchdog trips: none")
+    counters = " ".join(f"{k}={v}" for k, v in data["counters"].items())
+    _log(f"counters: {counters}")
+    _log(f"max |applied voltage| = {data['max_abs_applied_v']:.3f} V, final output {data['final_output_v']} V")
+    sys.stdout.write(json.dumps(data) + "\n")
+    sys.stdout.flush()
+    return 0

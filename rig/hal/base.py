@@ -22,6 +22,8 @@ import enum
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+from rig.errors import RigError
+
 
 class BackendState(enum.Enum):
     """Lifecycle state of a backend."""
@@ -41,6 +43,8 @@ class SampleFlags(enum.IntFlag):
     FAULT = 1 << 2
     SATURATED = 1 << 3
     LIMIT_SWITCH = 1 << 4
+    #: Armed, and the device had no answer to the previous sample at this tick (late or lost).
+    ANSWER_LATE = 1 << 5
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,8 +123,15 @@ class LinkCounters:
         return out
 
 
-class BackendError(Exception):
-    """A backend could not do what was asked; the message names the device and the cause."""
+class BackendError(RigError):
+    """A backend could not do what was asked; the message names the device and the cause.
+
+    A :class:`rig.errors.RigError`, so the command line reports it as one line (exit status 2).
+    """
+
+
+class BackendTimeout(BackendError):
+    """:meth:`Backend.read` waited ``timeout_s`` without a sample (shorter than the host watchdog; not a fault)."""
 
 
 class BackendFault(BackendError):

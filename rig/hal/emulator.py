@@ -1,0 +1,602 @@
+"""A DAQ emulator on a pseudo-terminal that speaks exactly ``docs/protocol.md``.
+
+:class:`DaqEmulator` opens a pty (``os.openpty``); the host opens the slave path
+(e.g. ``/dev/pts/7``) with pyserial as if it were the real DAQ. The emulator's
+plant is the simulator's :class:`rig.sim.plant.Plant`; its device clock ticks at
+the configured rate on absolute deadlines (skipping, never bursting, after an
+overrun). It implements the device watchdog (0 V, latched until re-armed) and
+fault injection on the link (drop, corrupt, delay, stall, disconnect; section 8
+of the protocol spec). All waiting is done in ``select`` on the pty master, so
+the emulator does not spin.
+
+Tick ``k`` (section 1 of the spec): latch the newest answer as the output for
+``[t_k, t_{k+1})``, run the watchdog, read the encoders, send SAMPLE ``k``. The
+in-process :class:`rig.hal.sim.SimBackend` follows the same order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import gc
+import math
+import os
+import random
+import select
+import struct
+import time
+import tty
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from cobs import cobs
+
+from rig.errors import RigInputError
+from rig.hal import protocol as p
+from rig.hal.base import SampleFlags
+from rig.params import ENCODER_M_PER_COUNT, PlantParams
+from rig.sim.plant import Plant, SimSettings
+
+#: Firmware string the emulator reports in INFO (at most 12 ASCII characters).
+FIRMWARE: str = "cartrig-emu"
+MIN_RATE_HZ: int = 10
+MAX_RATE_HZ: int = 5000
+MIN_WATCHDOG_MS: int = 2
+MAX_WATCHDOG_MS: int = 10_000
+#: Output range of the emulated amplifier input, V (the IP02 lab limit).
+VOLTAGE_RANGE_V: tuple[float, float] = (-6.0, 6.0)
+#: Without any valid host frame for this long, the device stops streaming (idle), s.
+LINK_TIMEOUT_S: float = 1.0
+#: Value written into a corrupted frame's field (SAMPLE counts offset; COMMAND voltage).
+CORRUPT_COUNTS_OFFSET: int = 1 << 30
+CORRUPT_VOLTAGE_V: float = 1000.0
+_RTT_KEEP = 4096
+
+
+@dataclass(frozen=True)
+class FaultInjection:
+    """Link faults to inject (``docs/protocol.md`` section 8). Probabilities per frame and direction.
+
+    Attributes:
+        drop: probability of dropping a frame, in [0, 1).
+        corrupt: probability of corrupting a frame, in [0, 1).
+        delay_ms: extra latency of every device -> host frame, ms.
+        stall_at_s: device time at which the firmware stalls, s (None = never).
+        stall_ms: length of the stall, ms.
+        disconnect_at_s: device time at which the device closes the pty, s (None = never).
+    """
+
+    drop: float = 0.0
+    corrupt: float = 0.0
+    delay_ms: float = 0.0
+    stall_at_s: float | None = None
+    stall_ms: float = 0.0
+    disconnect_at_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("drop", "corrupt"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value < 1.0):
+                raise RigInputError(f"--{name} must be a probability in [0, 1), got {value}")
+        for name, flag in (("delay_ms", "--delay-ms"), ("stall_ms", "--stall-ms")):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 60_000.0):
+                raise RigInputError(f"{flag} must be in [0, 60000] ms, got {value}")
+        for name, flag in (("stall_at_s", "--stall-at"), ("disconnect_at_s", "--disconnect-at")):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0.0):
+                raise RigInputError(f"{flag} must be a device time >= 0 s, got {value}")
+        if self.stall_at_s is not None and self.stall_ms <= 0:
+            raise RigInputError("--stall-at needs --stall-ms > 0 (the stall's length in ms)")
+
+
+@dataclass
+class EmulatorCounters:
+    """What the device saw and did (logged on exit)."""
+
+    ticks: int = 0
+    ticks_skipped: int = 0
+    samples_sent: int = 0
+    frames_rx: int = 0
+    crc_errors_rx: int = 0
+    cobs_errors_rx: int = 0
+    overflows_rx: int = 0
+    commands_applied: int = 0
+    commands_ignored: int = 0
+    rejected_commands: int = 0
+    late_answers: int = 0
+    missed_answers: int = 0
+    watchdog_trips: int = 0
+    tx_overflows: int = 0
+    dropped_tx: int = 0
+    corrupted_tx: int = 0
+    dropped_rx: int = 0
+    corrupted_rx: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters by name."""
+        return dict(self.__dict__)
+
+
+@dataclass
+class WatchdogTrip:
+    """One device watchdog trip: when, and how long after the last valid command."""
+
+    device_time_s: float
+    since_last_command_ms: float
+    output_v: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        """JSON-ready view (s, ms, V)."""
+        return {
+            "device_time_s": round(self.device_time_s, 6),
+            "since_last_command_ms": round(self.since_last_command_ms, 3),
+            "output_v": self.output_v,
+        }
+
+
+@dataclass
+class _Pending:
+    voltage: float
+    answers: int
+
+
+@dataclass
+class EmulatorSummary:
+    """Everything the emulator reports on exit."""
+
+    device: str
+    rate_hz: float
+    watchdog_ms: int
+    counters: EmulatorCounters
+    trips: list[WatchdogTrip]
+    max_abs_applied_v: float
+    final_output_v: float
+    rtt_s: list[float] = field(default_factory=list)
+    disconnected_at_s: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready view; round-trip times (sample sent -> its command received) in µs."""
+        rtt = np.asarray(self.rtt_s) * 1e6
+        stats = (
+            {
+                "n": len(rtt),
+                "p50": float(np.percentile(rtt, 50)),
+                "p99": float(np.percentile(rtt, 99)),
+                "max": float(rtt.max()),
+            }
+            if len(rtt)
+            else {"n": 0}
+        )
+        return {
+            "device": self.device,
+            "rate_hz": self.rate_hz,
+            "watchdog_ms": self.watchdog_ms,
+            "counters": self.counters.as_dict(),
+            "watchdog_trips": [t.as_dict() for t in self.trips],
+            "max_abs_applied_v": self.max_abs_applied_v,
+            "final_output_v": self.final_output_v,
+            "disconnected_at_s": self.disconnected_at_s,
+            "rtt_us": stats,
+        }
+
+
+class DaqEmulator:
+    """The emulated DAQ. Create it (the pty exists from then on: :attr:`device_path`), then :meth:`run`.
+
+    Args:
+        plant: the plant constants of the emulated rig.
+        settings: the simulator's settings (friction, noise, ...).
+        rate_hz: initial sample rate, Hz (the host's CONFIGURE sets it).
+        watchdog_ms: initial device watchdog, ms (the host's CONFIGURE sets it).
+        faults: link faults to inject.
+        seed: seed of the plant (as for the simulator) and of the fault injection.
+        log: where human-readable events go (one line each).
+    """
+
+    def __init__(
+        self,
+        plant: PlantParams,
+        settings: SimSettings | None = None,
+        *,
+        rate_hz: float = 1000.0,
+        watchdog_ms: float = 50.0,
+        faults: FaultInjection | None = None,
+        seed: int | None = 0,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        _check_rate(rate_hz)
+        _check_watchdog(watchdog_ms)
+        self.settings = settings or SimSettings()
+        self.faults = faults or FaultInjection()
+        self._plant = Plant(plant, self.settings, seed)
+        _warm_up(plant, self.settings)
+        self._log = log or (lambda _msg: None)
+        base_seed = 0 if seed is None else int(seed)
+        self._rng_tx = random.Random(base_seed * 2 + 1)
+        self._rng_rx = random.Random(base_seed * 2 + 2)
+        self.counters = EmulatorCounters()
+        self.trips: list[WatchdogTrip] = []
+        self._rate_hz = float(rate_hz)
+        self._watchdog_ms = round(watchdog_ms)
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)
+        self.device_path: str = os.ttyname(self._slave)
+        self._connected = True
+        self._disconnected_at_s: float | None = None
+        self._splitter = p.FrameSplitter()
+        self._decoder = p.FrameDecoder()
+        self._stop = False
+        self._tx_seq = 0
+        self._delayed: deque[tuple[float, bytes]] = deque()
+        self._sent_at = np.full(_RTT_KEEP, np.nan)
+        self._sent_seq = np.full(_RTT_KEEP, -1, dtype=np.int64)
+        self._rtt: list[float] = []
+        self._max_abs_v = 0.0
+        self._stall_done = False
+        self._idle()
+
+    # ---- state ------------------------------------------------------------------------------------
+    def _idle(self) -> None:
+        self._streaming = False
+        self._armed = False
+        self._tripped = False
+        self._arm_request = False
+        self._disarm_request = False
+        self._applied_v = 0.0
+        self._applied_ack = p.NO_ACK
+        self._pending: _Pending | None = None
+        self._k = -1
+        self._t0 = 0.0
+        self._next_tick = math.inf
+        self._last_cmd_t = 0.0
+        self._armed_since = 0
+        self._last_host_frame = time.monotonic()
+
+    @property
+    def period_s(self) -> float:
+        """The sample period, s."""
+        return 1.0 / self._rate_hz
+
+    @property
+    def output_v(self) -> float:
+        """The voltage the device is applying now, V."""
+        return self._applied_v
+
+    def request_stop(self) -> None:
+        """Make :meth:`run` return at its next wake-up (safe from a signal handler)."""
+        self._stop = True
+
+    # ---- main loop ----------------------------------------------------------------------------------
+    def run(self, max_duration_s: float | None = None) -> EmulatorSummary:
+        """Serve the host until :meth:`request_stop`, a disconnect (after the watchdog), or ``max_duration_s``."""
+        gc.collect()
+        gc.freeze()
+        started = time.monotonic()
+        while not self._stop:
+            now = time.monotonic()
+            if max_duration_s is not None and now - started >= max_duration_s:
+                break
+            if self._streaming and now >= self._next_tick:
+                self._tick(now)
+                now = time.monotonic()
+            self._flush_delayed(now)
+            if self._streaming and now - self._last_host_frame > LINK_TIMEOUT_S:
+                self._log(f"no valid host frame for {LINK_TIMEOUT_S:.1f} s: stream stopped, output 0 V (idle)")
+                self._idle()
+            if not self._connected and not self._armed:
+                break
+            wait = 0.05
+            if self._streaming:
+                wait = min(wait, self._next_tick - now)
+            if self._delayed:
+                wait = min(wait, self._delayed[0][0] - now)
+            wait = max(0.0, wait)
+            if self._connected:
+                ready, _, _ = select.select([self._master], [], [], wait)
+                if ready:
+                    self._receive(time.monotonic())
+            elif wait > 0:
+                time.sleep(wait)
+        return self.summary()
+
+    def summary(self) -> EmulatorSummary:
+        """The counters, watchdog trips and round-trip times so far."""
+        self.counters.crc_errors_rx = self._decoder.crc_errors
+        self.counters.cobs_errors_rx = self._decoder.cobs_errors
+        self.counters.overflows_rx = self._splitter.overflows
+        return EmulatorSummary(
+            device=self.device_path,
+            rate_hz=self._rate_hz,
+            watchdog_ms=self._watchdog_ms,
+            counters=self.counters,
+            trips=list(self.trips),
+            max_abs_applied_v=self._max_abs_v,
+            final_output_v=self._applied_v,
+            rtt_s=list(self._rtt),
+            disconnected_at_s=self._disconnected_at_s,
+        )
+
+    def close(self) -> None:
+        """Release the pty (the host then sees a disconnect). Safe to call twice."""
+        if self._connected:
+            self._connected = False
+            for fd in (self._master, self._slave):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+
+    # ---- the tick -------------------------------------------------------------------------------------
+    def _tick(self, now: float) -> None:
+        T = self.period_s
+        k_new = self._k + 1
+        due = math.floor((now - self._t0) / T + 1e-9)
+        if due > k_new:
+            self.counters.ticks_skipped += due - k_new
+            k_new = due
+        if self._k >= 0:
+            self._plant.advance(self._applied_v, (k_new - self._k) * T)
+        prev_k, self._k = self._k, k_new
+        t_k = k_new * T
+        self._next_tick = self._t0 + (k_new + 1) * T
+        self.counters.ticks += 1
+        faults = self.faults
+        if faults.disconnect_at_s is not None and self._connected and t_k >= faults.disconnect_at_s:
+            self._disconnected_at_s = t_k
+            self.close()
+            self._log(f"disconnect at device time {t_k:.4f} s: pty closed (armed={self._armed})")
+        flags = self._latch(k_new, prev_k, t_k)
+        if self._armed and t_k + T - self._last_cmd_t > self._watchdog_ms / 1000.0:
+            self._trip(t_k)
+        if not self._armed:
+            self._applied_v = 0.0
+        else:
+            flags |= SampleFlags.ARMED
+        if self._tripped:
+            flags |= SampleFlags.WATCHDOG_TRIPPED | SampleFlags.FAULT
+        x = self._plant.true_state
+        stop = self.settings.end_stop_m
+        if stop is not None and max(abs(x[0]), abs(x[1])) >= stop - 1e-9:
+            flags |= SampleFlags.LIMIT_SWITCH
+        c_ac, c_pc = self._plant.counts()
+        self._max_abs_v = max(self._max_abs_v, abs(self._applied_v))
+        if self._connected:
+            msg = p.SampleMsg(int(c_ac), int(c_pc), int(flags), self._applied_v)
+            self._sent_at[k_new % _RTT_KEEP] = now
+            self._sent_seq[k_new % _RTT_KEEP] = k_new
+            self._send(msg, k_new, self._applied_ack, round(t_k * 1e6), now, is_sample=True)
+        if faults.stall_at_s is not None and not self._stall_done and t_k >= faults.stall_at_s:
+            self._stall_done = True
+            self._log(f"stall at device time {t_k:.4f} s for {faults.stall_ms:.1f} ms")
+            end = time.monotonic() + faults.stall_ms / 1000.0
+            while (left := end - time.monotonic()) > 0:
+                time.sleep(left)
+
+    def _latch(self, k: int, prev_k: int, t_k: float) -> SampleFlags:
+        """Step 1 of a tick: arm/disarm requests, then the newest answer becomes the output."""
+        flags = SampleFlags.NONE
+        if self._disarm_request:
+            self._disarm_request = False
+            self._armed = False
+            self._pending = None
+        if self._arm_request:
+            self._arm_request = False
+            self._armed = True
+            self._tripped = False
+            self._pending = None
+            self._applied_v = 0.0
+            self._applied_ack = p.NO_ACK
+            self._armed_since = k
+            self._last_cmd_t = t_k
+            return flags
+        if not self._armed:
+            return flags
+        pending = self._pending
+        if (pending is None or pending.answers != prev_k) and prev_k >= self._armed_since:
+            flags |= SampleFlags.ANSWER_LATE
+            self.counters.missed_answers += 1
+        if pending is not None:
+            self._pending = None
+            lo, hi = VOLTAGE_RANGE_V
+            v = min(max(pending.voltage, lo), hi)
+            if v != pending.voltage:
+                flags |= SampleFlags.SATURATED
+            self._applied_v = v
+            self._applied_ack = pending.answers
+            self.counters.commands_applied += 1
+        return flags
+
+    def _trip(self, t_k: float) -> None:
+        since_ms = (t_k - self._last_cmd_t) * 1000.0
+        self._armed = False
+        self._tripped = True
+        self._pending = None
+        self._applied_v = 0.0
+        self.counters.watchdog_trips += 1
+        self.trips.append(WatchdogTrip(t_k, since_ms))
+        self._log(
+            f"watchdog tripped at device time {t_k:.4f} s: no valid command for {since_ms:.1f} ms "
+            f"(limit {self._watchdog_ms} ms); output 0 V, latched until re-armed"
+        )
+        if self._connected:
+            detail = max(0, round(since_ms))
+            self._send(p.FaultMsg(p.FaultCode.WATCHDOG, detail), self._next_seq(), p.NO_ACK, round(t_k * 1e6))
+
+    # ---- receive --------------------------------------------------------------------------------------
+    def _receive(self, now: float) -> None:
+        data = bytearray()
+        while True:
+            try:
+                chunk = os.read(self._master, 4096)
+            except BlockingIOError:
+                break
+            except OSError as exc:
+                if exc.errno == errno.EIO:
+                    break
+                raise
+            if not chunk:
+                break
+            data += chunk
+        for chunk in self._splitter.feed(bytes(data)):
+            rng = self._rng_rx
+            if self.faults.drop and rng.random() < self.faults.drop:
+                self.counters.dropped_rx += 1
+                continue
+            if self.faults.corrupt and rng.random() < self.faults.corrupt:
+                self.counters.corrupted_rx += 1
+                chunk = _corrupt_chunk(chunk)
+            frame = self._decoder.decode_chunk(chunk)
+            if frame is not None:
+                self._handle(frame, now)
+
+    def _handle(self, frame: p.Frame, now: float) -> None:
+        self.counters.frames_rx += 1
+        self._last_host_frame = now
+        msg = frame.msg
+        if isinstance(msg, p.CommandMsg):
+            self._on_command(msg, frame.ack, now)
+        elif isinstance(msg, p.Hello):
+            self._idle()
+            self._send_info(frame.seq, now)
+        elif isinstance(msg, p.Configure):
+            self._on_configure(msg, frame.seq, now)
+        elif isinstance(msg, p.Arm):
+            if not self._streaming:
+                self._send(p.FaultMsg(p.FaultCode.NOT_CONFIGURED, 0), self._next_seq(), frame.seq, 0, now)
+            elif not self._armed:
+                self._arm_request = True
+        elif isinstance(msg, p.Disarm):
+            self._arm_request = False
+            self._disarm_request = True
+
+    def _on_command(self, msg: p.CommandMsg, answers: int, now: float) -> None:
+        if not self._armed:
+            self.counters.commands_ignored += 1
+            return
+        if not math.isfinite(msg.voltage):
+            self.counters.rejected_commands += 1
+            self._send(p.FaultMsg(p.FaultCode.BAD_COMMAND, 0), self._next_seq(), answers, 0, now)
+            return
+        slot = answers % _RTT_KEEP
+        if self._sent_seq[slot] == answers:
+            self._rtt.append(now - self._sent_at[slot])
+        if answers != self._k:
+            self.counters.late_answers += 1
+        self._last_cmd_t = now - self._t0
+        pending = self._pending
+        if pending is None or 0 < p.seq_distance(answers, pending.answers) < (1 << 31):
+            self._pending = _Pending(float(msg.voltage), answers)
+
+    def _on_configure(self, msg: p.Configure, seq: int, now: float) -> None:
+        rate_ok = MIN_RATE_HZ <= msg.rate_hz <= MAX_RATE_HZ
+        watchdog_ms = msg.watchdog_ms or self._watchdog_ms  # 0: keep the current setting
+        wd_ok = MIN_WATCHDOG_MS <= watchdog_ms <= MAX_WATCHDOG_MS
+        if not (rate_ok and wd_ok):
+            detail = 0 if rate_ok else max(0, min(int(msg.rate_hz), 0xFFFFFFFF))
+            self._send(p.FaultMsg(p.FaultCode.BAD_CONFIG, detail), self._next_seq(), seq, 0, now)
+            return
+        self._idle()
+        self._rate_hz = float(msg.rate_hz)
+        self._watchdog_ms = int(watchdog_ms)
+        self._streaming = True
+        self._t0 = now
+        self._next_tick = now
+        self._last_host_frame = now
+        self._send_info(seq, now)
+
+    def _send_info(self, answers: int, now: float) -> None:
+        lo, hi = VOLTAGE_RANGE_V
+        info = p.Info(FIRMWARE, self._rate_hz, 1.0 / ENCODER_M_PER_COUNT, lo, hi, self._watchdog_ms, MAX_RATE_HZ)
+        self._send(info, self._next_seq(), answers, 0, now)
+
+    # ---- send -----------------------------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        self._tx_seq = (self._tx_seq + 1) % p.SEQ_MOD
+        return self._tx_seq
+
+    def _send(
+        self, msg: p.Message, seq: int, ack: int, time_us: int, now: float | None = None, *, is_sample: bool = False
+    ) -> None:
+        if not self._connected:
+            return
+        body = p.encode_body(msg, seq, ack, time_us)
+        rng = self._rng_tx
+        if self.faults.drop and rng.random() < self.faults.drop:
+            self.counters.dropped_tx += 1
+            return
+        if self.faults.corrupt and rng.random() < self.faults.corrupt:
+            self.counters.corrupted_tx += 1
+            body = _corrupt_body(body)
+        wire = p.wrap_body(body)
+        if is_sample:
+            self.counters.samples_sent += 1
+        if self.faults.delay_ms > 0:
+            when = (time.monotonic() if now is None else now) + self.faults.delay_ms / 1000.0
+            self._delayed.append((when, wire))
+            return
+        self._write(wire)
+
+    def _flush_delayed(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            _, wire = self._delayed.popleft()
+            self._write(wire)
+
+    def _write(self, wire: bytes) -> None:
+        if not self._connected:
+            return
+        try:
+            written = os.write(self._master, wire)
+        except BlockingIOError:
+            self.counters.tx_overflows += 1
+            return
+        except OSError:
+            self.counters.tx_overflows += 1
+            return
+        if written < len(wire):
+            self.counters.tx_overflows += 1
+
+
+def _corrupt_body(body: bytes) -> bytes:
+    """A copy of ``body`` with its value field replaced by a large value, CRC unchanged (spec section 8)."""
+    out = bytearray(body)
+    if out[1] == p.MsgType.SAMPLE:
+        (counts,) = struct.unpack_from("<i", out, p.HEADER.size)
+        struct.pack_into("<i", out, p.HEADER.size, counts + CORRUPT_COUNTS_OFFSET)
+    elif out[1] == p.MsgType.COMMAND:
+        struct.pack_into("<f", out, p.HEADER.size, CORRUPT_VOLTAGE_V)
+    else:
+        out[2] ^= 0xFF
+    return bytes(out)
+
+
+def _corrupt_chunk(chunk: bytes) -> bytes:
+    """A received COBS chunk corrupted as :func:`_corrupt_body` (or one byte flipped if it is not valid COBS)."""
+    try:
+        body = cobs.decode(chunk)
+    except cobs.DecodeError:
+        out = bytearray(chunk)
+        out[0] = (out[0] % 255) + 1
+        return bytes(out)
+    if len(body) <= p.HEADER.size:
+        return chunk[::-1] or b"\x01"
+    return cobs.encode(_corrupt_body(body))
+
+
+def _warm_up(plant: PlantParams, settings: SimSettings) -> None:
+    """Run a throwaway plant once, so that the numba kernels are loaded before the first tick."""
+    scratch = Plant(plant, settings, 0)
+    scratch.advance(0.0, 1e-3)
+    scratch.counts()
+
+
+def _check_rate(rate_hz: float) -> None:
+    if not (math.isfinite(rate_hz) and MIN_RATE_HZ <= rate_hz <= MAX_RATE_HZ):
+        raise RigInputError(f"--rate must be in [{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz, got {rate_hz}")
+
+
+def _check_watchdog(watchdog_ms: float) -> None:
+    if not (math.isfinite(watchdog_ms) and MIN_WATCHDOG_MS <= watchdog_ms <= MAX_WATCHDOG_MS):
+        raise RigInputError(f"--watchdog-ms must be in [{MIN_WATCHDOG_MS}, {MAX_WATCHDOG_MS}] ms, got {watchdog_ms}")

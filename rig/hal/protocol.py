@@ -1,0 +1,418 @@
+"""Encoding and decoding of the serial DAQ protocol (``docs/protocol.md``), with no I/O.
+
+A frame on the wire is ``0x00 | COBS(header | payload | crc32) | 0x00``. The
+CRC-32 is seeded with a hash of the message's layout, so a frame built for
+another layout fails its CRC instead of being misparsed. Both the host
+(:mod:`rig.hal.serial`) and the emulator (:mod:`rig.hal.emulator`) use this
+module; :class:`FrameDecoder` turns an arbitrary byte stream into valid frames
+and never raises.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from cobs import cobs
+
+#: The protocol version this module speaks.
+PROTOCOL_VERSION: int = 1
+#: Header layout: version, type, seq, ack, time_us.
+HEADER_FORMAT: str = "<BBIIQ"
+HEADER = struct.Struct(HEADER_FORMAT)
+_CRC = struct.Struct("<I")
+#: Frame delimiter.
+DELIMITER: bytes = b"\x00"
+#: Largest frame on the wire (both delimiters included), bytes: one USB full-speed packet.
+MAX_WIRE_FRAME: int = 64
+#: Largest COBS chunk a receiver buffers before dropping it (MAX_WIRE_FRAME minus the delimiters).
+MAX_CHUNK: int = MAX_WIRE_FRAME - 2
+#: ``ack`` value meaning "answers nothing".
+NO_ACK: int = 0xFFFFFFFF
+#: Sequence numbers are uint32 and wrap.
+SEQ_MOD: int = 1 << 32
+#: Largest magnitude a float32 field can carry.
+_F32_MAX: float = 3.4028234663852886e38
+
+
+class MsgType(enum.IntEnum):
+    """Message type codes (the header's ``type`` byte)."""
+
+    HELLO = 0x01
+    INFO = 0x02
+    CONFIGURE = 0x03
+    ARM = 0x04
+    DISARM = 0x05
+    SAMPLE = 0x06
+    COMMAND = 0x07
+    FAULT = 0x08
+    HEARTBEAT = 0x09
+
+
+class FaultCode(enum.IntEnum):
+    """FAULT message codes."""
+
+    WATCHDOG = 1
+    BAD_CONFIG = 2
+    BAD_COMMAND = 3
+    NOT_CONFIGURED = 4
+
+
+class FrameError(ValueError):
+    """A body that is not a valid frame (CRC, length, or unknown version/type)."""
+
+
+# ---- messages -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Hello:
+    """Host -> device: who are you (the device stops streaming, disarms, answers INFO)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.HELLO
+
+
+@dataclass(frozen=True, slots=True)
+class Info:
+    """Device -> host: firmware, rate (Hz), counts per metre, voltage range (V), watchdog (ms), max rate (Hz)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.INFO
+    firmware: str
+    rate_hz: float
+    counts_per_m: float
+    v_min: float
+    v_max: float
+    watchdog_ms: int
+    max_rate_hz: int
+
+
+@dataclass(frozen=True, slots=True)
+class Configure:
+    """Host -> device: sample rate (Hz) and device watchdog (ms); the stream restarts at k = 0."""
+
+    TYPE: ClassVar[MsgType] = MsgType.CONFIGURE
+    rate_hz: float
+    watchdog_ms: int
+
+
+@dataclass(frozen=True, slots=True)
+class Arm:
+    """Host -> device: power the output from the next tick; clears a latched watchdog trip."""
+
+    TYPE: ClassVar[MsgType] = MsgType.ARM
+
+
+@dataclass(frozen=True, slots=True)
+class Disarm:
+    """Host -> device: 0 V from the next tick, commands ignored."""
+
+    TYPE: ClassVar[MsgType] = MsgType.DISARM
+
+
+@dataclass(frozen=True, slots=True)
+class SampleMsg:
+    """Device -> host: encoder counts, status flags and the voltage applied from this tick (V)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.SAMPLE
+    counts_active: int
+    counts_passive: int
+    flags: int
+    applied_v: float
+
+
+@dataclass(frozen=True, slots=True)
+class CommandMsg:
+    """Host -> device: the voltage to apply (V), answering the sample named by the header's ``ack``."""
+
+    TYPE: ClassVar[MsgType] = MsgType.COMMAND
+    voltage: float
+
+
+@dataclass(frozen=True, slots=True)
+class FaultMsg:
+    """Device -> host: a fault code (:class:`FaultCode`) and a code-specific detail."""
+
+    TYPE: ClassVar[MsgType] = MsgType.FAULT
+    code: int
+    detail: int
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """Either direction: liveness (the host answers samples with it while disarmed)."""
+
+    TYPE: ClassVar[MsgType] = MsgType.HEARTBEAT
+
+
+Message = Hello | Info | Configure | Arm | Disarm | SampleMsg | CommandMsg | FaultMsg | Heartbeat
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """A decoded frame: the message and its header fields."""
+
+    msg: Message
+    seq: int
+    ack: int
+    time_us: int
+    version: int = PROTOCOL_VERSION
+
+    @property
+    def type(self) -> MsgType:
+        """The message type."""
+        return self.msg.TYPE
+
+
+# ---- layouts ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How one message type is laid out, and its CRC seed."""
+
+    msg_type: MsgType
+    payload_format: str
+    frozen: bool
+    to_fields: Callable[[Any], tuple[Any, ...]]
+    from_fields: Callable[[tuple[Any, ...]], Message]
+
+    @property
+    def payload(self) -> struct.Struct:
+        """The payload's struct."""
+        return struct.Struct(self.payload_format)
+
+    @property
+    def body_size(self) -> int:
+        """Header + payload + CRC, bytes."""
+        return HEADER.size + self.payload.size + _CRC.size
+
+    def seed_text(self, version: int) -> bytes:
+        """The layout string whose CRC-32 seeds this type's frame CRC (docs/protocol.md, section 2)."""
+        tag = "any" if self.frozen else f"v{version}"
+        return f"cartrig/{tag}/{self.msg_type.name}/{HEADER_FORMAT}/{self.payload_format}".encode()
+
+    def seed(self, version: int) -> int:
+        """The CRC seed for ``version``."""
+        return zlib.crc32(self.seed_text(version))
+
+
+def _info_fields(m: Info) -> tuple[Any, ...]:
+    return (
+        m.firmware.encode("ascii", "replace")[:12],
+        m.rate_hz,
+        m.counts_per_m,
+        m.v_min,
+        m.v_max,
+        m.watchdog_ms,
+        m.max_rate_hz,
+    )
+
+
+def _info_from(f: tuple[Any, ...]) -> Info:
+    firmware = f[0].split(b"\x00", 1)[0].decode("ascii", "replace")
+    return Info(firmware, f[1], f[2], f[3], f[4], f[5], f[6])
+
+
+def _empty(cls: type[Any]) -> Callable[[tuple[Any, ...]], Message]:
+    instance = cls()
+    return lambda _f: instance
+
+
+LAYOUTS: dict[MsgType, Layout] = {
+    MsgType.HELLO: Layout(MsgType.HELLO, "<", True, lambda m: (), _empty(Hello)),
+    MsgType.INFO: Layout(MsgType.INFO, "<12sffffHH", True, _info_fields, _info_from),
+    MsgType.CONFIGURE: Layout(
+        MsgType.CONFIGURE, "<fH", False, lambda m: (m.rate_hz, m.watchdog_ms), lambda f: Configure(*f)
+    ),
+    MsgType.ARM: Layout(MsgType.ARM, "<", False, lambda m: (), _empty(Arm)),
+    MsgType.DISARM: Layout(MsgType.DISARM, "<", False, lambda m: (), _empty(Disarm)),
+    MsgType.SAMPLE: Layout(
+        MsgType.SAMPLE,
+        "<iiHf",
+        False,
+        lambda m: (m.counts_active, m.counts_passive, m.flags, m.applied_v),
+        lambda f: SampleMsg(*f),
+    ),
+    MsgType.COMMAND: Layout(MsgType.COMMAND, "<f", False, lambda m: (m.voltage,), lambda f: CommandMsg(*f)),
+    MsgType.FAULT: Layout(MsgType.FAULT, "<BI", False, lambda m: (m.code, m.detail), lambda f: FaultMsg(*f)),
+    MsgType.HEARTBEAT: Layout(MsgType.HEARTBEAT, "<", False, lambda m: (), _empty(Heartbeat)),
+}
+
+_PAYLOAD_STRUCTS: dict[MsgType, struct.Struct] = {t: lay.payload for t, lay in LAYOUTS.items()}
+_BODY_SIZES: dict[MsgType, int] = {t: lay.body_size for t, lay in LAYOUTS.items()}
+_SEEDS: dict[tuple[int, MsgType], int] = {
+    (PROTOCOL_VERSION, t): lay.seed(PROTOCOL_VERSION) for t, lay in LAYOUTS.items()
+}
+
+
+def crc_seed(version: int, msg_type: MsgType) -> int | None:
+    """The CRC seed of ``(version, msg_type)``, or None if this module cannot verify such a frame."""
+    seed = _SEEDS.get((version, msg_type))
+    if seed is None and msg_type in LAYOUTS and LAYOUTS[msg_type].frozen:
+        return LAYOUTS[msg_type].seed(version)
+    return seed
+
+
+# ---- encode -------------------------------------------------------------------------------------
+
+
+def _check_fields(msg: Message) -> None:
+    for name in ("voltage", "applied_v", "rate_hz", "counts_per_m", "v_min", "v_max"):
+        value = getattr(msg, name, None)
+        if value is not None and not (math.isfinite(value) and abs(value) <= _F32_MAX):
+            raise ValueError(f"{type(msg).__name__}.{name} must be a finite float32, got {value!r}")
+
+
+def encode_body(msg: Message, seq: int, ack: int = NO_ACK, time_us: int = 0, version: int = PROTOCOL_VERSION) -> bytes:
+    """The frame body (header, payload, CRC) of ``msg``; raises ValueError for values the layout cannot carry."""
+    layout = LAYOUTS[msg.TYPE]
+    _check_fields(msg)
+    seed = crc_seed(version, msg.TYPE)
+    if seed is None:
+        raise ValueError(f"cannot encode {msg.TYPE.name} for protocol version {version}")
+    try:
+        head = HEADER.pack(version, msg.TYPE, seq % SEQ_MOD, ack % SEQ_MOD, time_us % (1 << 64))
+        data = head + _PAYLOAD_STRUCTS[msg.TYPE].pack(*layout.to_fields(msg))
+    except struct.error as exc:
+        raise ValueError(f"cannot encode {msg!r}: {exc}") from None
+    return data + _CRC.pack(zlib.crc32(data, seed))
+
+
+def wrap_body(body: bytes) -> bytes:
+    """A body as it goes on the wire: ``0x00 | COBS(body) | 0x00``."""
+    return DELIMITER + cobs.encode(body) + DELIMITER
+
+
+def encode_frame(msg: Message, seq: int, ack: int = NO_ACK, time_us: int = 0, version: int = PROTOCOL_VERSION) -> bytes:
+    """The bytes to send for ``msg`` (see :func:`encode_body` and :func:`wrap_body`)."""
+    return wrap_body(encode_body(msg, seq, ack, time_us, version))
+
+
+# ---- decode -------------------------------------------------------------------------------------
+
+
+def decode_body(body: bytes) -> Frame:
+    """The frame in a COBS-decoded ``body``; raises :class:`FrameError` unless it is valid."""
+    if len(body) < HEADER.size + _CRC.size:
+        raise FrameError(f"body of {len(body)} bytes is shorter than a header and a CRC")
+    version, type_code = body[0], body[1]
+    try:
+        msg_type = MsgType(type_code)
+    except ValueError:
+        raise FrameError(f"unknown message type 0x{type_code:02x}") from None
+    seed = crc_seed(version, msg_type)
+    if seed is None:
+        raise FrameError(f"unknown protocol version {version} for {msg_type.name}")
+    if len(body) != _BODY_SIZES[msg_type]:
+        raise FrameError(f"{msg_type.name} body must be {_BODY_SIZES[msg_type]} bytes, got {len(body)}")
+    (crc,) = _CRC.unpack_from(body, len(body) - _CRC.size)
+    if zlib.crc32(memoryview(body)[: -_CRC.size], seed) != crc:
+        raise FrameError(f"{msg_type.name} CRC mismatch")
+    _v, _t, seq, ack, time_us = HEADER.unpack_from(body, 0)
+    fields = _PAYLOAD_STRUCTS[msg_type].unpack_from(body, HEADER.size)
+    return Frame(LAYOUTS[msg_type].from_fields(fields), seq, ack, time_us, version)
+
+
+def crc_ok(body: bytes) -> bool:
+    """Whether ``body`` passes the CRC check of its (version, type), computed from the layout string."""
+    if len(body) < HEADER.size + _CRC.size:
+        return False
+    try:
+        layout = LAYOUTS[MsgType(body[1])]
+    except ValueError:
+        return False
+    (crc,) = _CRC.unpack_from(body, len(body) - _CRC.size)
+    return zlib.crc32(body[: -_CRC.size], zlib.crc32(layout.seed_text(body[0]))) == crc
+
+
+class FrameSplitter:
+    """Splits a byte stream at 0x00 delimiters into COBS chunks, buffering at most ``max_chunk`` bytes.
+
+    A chunk that grows beyond ``max_chunk`` without a delimiter is dropped and
+    counted in :attr:`overflows`; input is then discarded up to the next 0x00.
+    Empty chunks (two delimiters in a row) are skipped.
+    """
+
+    def __init__(self, max_chunk: int = MAX_CHUNK) -> None:
+        self.max_chunk = max_chunk
+        self.overflows = 0
+        self._buf = bytearray()
+        self._discarding = False
+
+    def feed(self, data: bytes) -> list[bytes]:
+        """The chunks completed by ``data`` (each without delimiters, never empty)."""
+        chunks: list[bytes] = []
+        parts = bytes(data).split(DELIMITER)
+        for i, part in enumerate(parts):
+            if i > 0:
+                if not self._discarding and self._buf:
+                    chunks.append(bytes(self._buf))
+                self._buf.clear()
+                self._discarding = False
+            if self._discarding or not part:
+                continue
+            self._buf += part
+            if len(self._buf) > self.max_chunk:
+                self.overflows += 1
+                self._buf.clear()
+                self._discarding = True
+        return chunks
+
+    @property
+    def pending(self) -> int:
+        """Bytes of an unterminated chunk held now."""
+        return len(self._buf)
+
+
+class FrameDecoder:
+    """Turns arbitrary bytes into valid :class:`Frame` s; never raises on any input.
+
+    Counters: :attr:`frames` (valid), :attr:`crc_errors` (COBS-decoded but
+    invalid: CRC, length, unknown version or type), :attr:`cobs_errors`,
+    :attr:`overflows` (chunks longer than the receive cap).
+    """
+
+    def __init__(self, max_chunk: int = MAX_CHUNK) -> None:
+        self.splitter = FrameSplitter(max_chunk)
+        self.frames = 0
+        self.crc_errors = 0
+        self.cobs_errors = 0
+
+    @property
+    def overflows(self) -> int:
+        """Chunks dropped because they exceeded the receive buffer cap."""
+        return self.splitter.overflows
+
+    def feed(self, data: bytes) -> list[Frame]:
+        """The valid frames completed by ``data``, in order."""
+        out: list[Frame] = []
+        for chunk in self.splitter.feed(data):
+            frame = self.decode_chunk(chunk)
+            if frame is not None:
+                out.append(frame)
+        return out
+
+    def decode_chunk(self, chunk: bytes) -> Frame | None:
+        """One COBS chunk (no delimiters) -> its frame, or None (counted) if it is not valid."""
+        try:
+            body = cobs.decode(chunk)
+        except (cobs.DecodeError, ValueError, TypeError):
+            self.cobs_errors += 1
+            return None
+        try:
+            frame = decode_body(body)
+        except (FrameError, struct.error, ValueError):
+            self.crc_errors += 1
+            return None
+        self.frames += 1
+        return frame
+
+
+def seq_distance(newer: int, older: int) -> int:
+    """``newer - older`` modulo 2^32 (the forward distance between two sequence numbers)."""
+    return (newer - older) % SEQ_MOD

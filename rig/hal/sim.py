@@ -1,0 +1,239 @@
+"""The simulator behind the backend contract: :class:`SimBackend` wraps :class:`rig.sim.plant.Plant`.
+
+Two modes:
+
+- **stepped** (``paced=False``): :meth:`SimBackend.read` produces the next sample at
+  once, as fast as the caller goes (tests, ``rig simulate``);
+- **paced** (``paced=True``): sample ``k`` is not returned before wall time
+  ``t0 + k T`` (absolute deadlines, sleep then spin; ``t0`` = the first read), and a
+  caller more than a period late gets the current tick, the missed ones skipped
+  (a sequence gap), as a device would (the dashboard).
+
+Timing is the DAQ's (``docs/protocol.md`` section 1): at tick ``k`` the answer
+to sample ``k-1`` becomes the output for ``[t_k, t_{k+1})``, then the encoders
+are read. The voltage goes through float32 and the +-6 V clamp, as on the wire.
+So the same maneuver with the same plant, settings and seed gives the same
+trajectory here and on ``rig emulate`` over the serial link.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from rig import __version__
+from rig.errors import RigInputError
+from rig.hal.base import (
+    BackendError,
+    BackendFault,
+    BackendState,
+    Command,
+    DeviceInfo,
+    LinkCounters,
+    Sample,
+    SampleFlags,
+)
+from rig.params import PlantParams
+from rig.sim.plant import Plant, SimSettings
+
+#: Output range of the simulated amplifier input, V (as the emulated DAQ's).
+VOLTAGE_RANGE_V: tuple[float, float] = (-6.0, 6.0)
+#: Paced mode: sleep until this long before a deadline, then spin, s.
+SPIN_S: float = 200e-6
+
+
+class SimBackend:
+    """The simulated rig as a :class:`rig.hal.base.Backend` (host-clocked, no link: counters stay 0).
+
+    Args:
+        plant: the plant constants of the simulated rig.
+        settings: the simulator's settings (friction, noise, ...); default :class:`SimSettings`.
+        rate_hz: sample rate, Hz.
+        paced: True for real time, False for as fast as possible.
+        seed: seed of the plant's noise generator.
+    """
+
+    def __init__(
+        self,
+        plant: PlantParams,
+        settings: SimSettings | None = None,
+        rate_hz: float = 1000.0,
+        paced: bool = False,
+        seed: int | None = 0,
+    ) -> None:
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise RigInputError(f"rate must be > 0 Hz, got {rate_hz}")
+        self.settings = settings or SimSettings()
+        self.rate_hz = float(rate_hz)
+        self.paced = bool(paced)
+        self.plant = Plant(plant, self.settings, seed)
+        self.plant.advance(0.0, 1.0 / self.rate_hz)  # loads the numba kernels now, not at the first tick
+        self.plant.counts()
+        self._state = BackendState.CLOSED
+        self._fault: str | None = None
+        self._info = DeviceInfo(
+            firmware=f"cartrig-sim {__version__}",
+            rate_hz=self.rate_hz,
+            counts_per_m=1.0 / self.settings.encoder_m_per_count,
+            voltage_range=VOLTAGE_RANGE_V,
+            protocol_version=0,
+            name=f"simulator ({'paced' if self.paced else 'stepped'})",
+        )
+        self._ticks_skipped = 0
+        self._reset_session()
+
+    def _reset_session(self) -> None:
+        self.plant.reset()
+        self._k = -1
+        self._t0: float | None = None
+        self._applied_v = 0.0
+        self._pending: float | None = None
+        self._pending_seq = -1
+        self._armed_since = 0
+        self._arm_request = False
+
+    # ---- properties ---------------------------------------------------------------------------------
+    @property
+    def state(self) -> BackendState:
+        """Current lifecycle state."""
+        return self._state
+
+    @property
+    def info(self) -> DeviceInfo:
+        """The simulator's device info (protocol_version 0: in-process)."""
+        return self._info
+
+    @property
+    def device_clocked(self) -> bool:
+        """False: the caller paces (a paced SimBackend still never returns a sample early)."""
+        return False
+
+    @property
+    def fault_reason(self) -> str | None:
+        """Why the backend is FAULTED, or None."""
+        return self._fault
+
+    @property
+    def period_s(self) -> float:
+        """The sample period, s."""
+        return 1.0 / self.rate_hz
+
+    # ---- lifecycle ------------------------------------------------------------------------------------
+    def open(self) -> DeviceInfo:
+        """Power up: both carts at rest at 0, time 0, 0 V (the plant is reset and re-seeded)."""
+        if self._state in (BackendState.OPEN, BackendState.ARMED):
+            return self._info
+        self._reset_session()
+        self._fault = None
+        self._state = BackendState.OPEN
+        return self._info
+
+    def arm(self) -> None:
+        """Armed from the next sample on (0 V until the first answer is latched)."""
+        if self._state is BackendState.FAULTED:
+            raise BackendFault(self._fault or "faulted")
+        if self._state is BackendState.CLOSED:
+            raise BackendError("simulator: arm() needs open() first")
+        if self._state is BackendState.OPEN:
+            self._arm_request = True
+            self._state = BackendState.ARMED
+
+    def read(self, timeout_s: float = 1.0) -> Sample:
+        """The next sample (see the module docstring for its timing)."""
+        if self._state is BackendState.FAULTED:
+            raise BackendFault(self._fault or "faulted")
+        if self._state is BackendState.CLOSED:
+            raise BackendError("simulator: read() needs open() first")
+        T = self.period_s
+        k_new = self._k + 1
+        if self.paced:
+            k_new = self._wait_for_tick(k_new)
+        if self._k >= 0:
+            self.plant.advance(self._applied_v, (k_new - self._k) * T)
+        prev_k, self._k = self._k, k_new
+        flags = self._latch(k_new, prev_k)
+        x = self.plant.true_state
+        stop = self.settings.end_stop_m
+        if stop is not None and max(abs(x[0]), abs(x[1])) >= stop - 1e-9:
+            flags |= SampleFlags.LIMIT_SWITCH
+        counts = self.plant.counts()
+        device_time_s = round(k_new * T * 1e6) / 1e6
+        return Sample(k_new, device_time_s, (int(counts[0]), int(counts[1])), flags, self._applied_v)
+
+    def _wait_for_tick(self, k: int) -> int:
+        now = time.perf_counter()
+        if self._t0 is None:
+            self._t0 = now - k * self.period_s
+        deadline = self._t0 + k * self.period_s
+        late_ticks = math.floor((now - deadline) / self.period_s)
+        if late_ticks >= 1:
+            self._ticks_skipped += late_ticks
+            return k + late_ticks
+        if deadline - now > SPIN_S:
+            time.sleep(deadline - now - SPIN_S)
+        while time.perf_counter() < deadline:
+            pass
+        return k
+
+    def _latch(self, k: int, prev_k: int) -> SampleFlags:
+        flags = SampleFlags.NONE
+        if self._state is not BackendState.ARMED:
+            self._applied_v = 0.0
+            self._pending = None
+            return flags
+        flags |= SampleFlags.ARMED
+        if self._arm_request:
+            self._arm_request = False
+            self._applied_v = 0.0
+            self._pending = None
+            self._armed_since = k
+            return flags
+        pending = self._pending
+        if (pending is None or self._pending_seq != prev_k) and prev_k >= self._armed_since:
+            flags |= SampleFlags.ANSWER_LATE
+        if pending is not None:
+            self._pending = None
+            lo, hi = VOLTAGE_RANGE_V
+            v = min(max(pending, lo), hi)
+            if v != pending:
+                flags |= SampleFlags.SATURATED
+            self._applied_v = v
+        return flags
+
+    def write(self, command: Command) -> None:
+        """Answer a sample: the voltage (V, float32 as on the wire) is applied from the next sample on."""
+        if self._state is not BackendState.ARMED:
+            return
+        voltage = float(command.voltage)
+        if not math.isfinite(voltage):
+            self._fault = f"simulator: non-finite voltage command {voltage}"
+            self._state = BackendState.FAULTED
+            self._applied_v = 0.0
+            raise BackendFault(self._fault)
+        self._pending = float(np.float32(voltage))
+        self._pending_seq = command.seq
+
+    def disarm(self) -> None:
+        """0 V from the next sample; commands ignored."""
+        if self._state is BackendState.ARMED:
+            self._state = BackendState.OPEN
+        self._arm_request = False
+        self._pending = None
+
+    def close(self) -> None:
+        """Disarm and stop. Safe to call twice."""
+        self.disarm()
+        self._state = BackendState.CLOSED
+        self._fault = None
+
+    def reset(self) -> None:
+        """Clear a latched fault (back to OPEN, disarmed; the plant keeps its state)."""
+        if self._state is BackendState.FAULTED:
+            self._fault = None
+            self._state = BackendState.OPEN
+
+    def counters(self) -> LinkCounters:
+        """No link: all zero, plus ``ticks_skipped`` (paced mode, caller late)."""
+        return LinkCounters(extra={"ticks_skipped": self._ticks_skipped})
