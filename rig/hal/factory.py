@@ -1,5 +1,4 @@
-"""Build a backend by name: ``sim`` (:class:`rig.hal.sim.SimBackend`) or ``serial`` (:class:`rig.hal.serial.SerialBackend`).
-"""
+"""Build a backend by name: ``sim`` (:class:`~rig.hal.sim.SimBackend`) or ``serial`` (SerialBackend)."""
 
 from __future__ import annotations
 
