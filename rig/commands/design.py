@@ -97,10 +97,10 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def _run_design(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
     from rig.design.analysis import analyze_gain
     from rig.design.lmi import DEFAULT_EPS, design_lmi
 
-    config = config_from_args(args)
     design = design_lmi(
         config,
         solver=args.solver,
@@ -169,10 +169,10 @@ def _run_design(args: argparse.Namespace) -> int:
 
 
 def _run_analyze(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
     from rig.design.analysis import analyze_gain
     from rig.design.gains import GAIN_NAMES, parse_gain, resolve_gain
 
-    config = config_from_args(args)
     if len(args.gain) == 1 and args.gain[0].strip().lower() in GAIN_NAMES:
         choice = resolve_gain(args.gain[0], config)
         K, name = choice.K, choice.name
