@@ -83,7 +83,8 @@ def main() -> None:
     args = parser.parse_args()
     print(f"LMI design (eq. 13), Clarabel, median of {args.repeats}; wall times in ms")
     print(
-        f"{'vertices':>8} {'cold':>8} {'design_lmi':>11} {'solver':>8} {'bare cvxpy':>11} {'ratio':>7} {'|dK|/|K|':>9}"
+        f"{'vertices':>8} {'cold':>8} {'design_lmi':>11} {'solver':>8} {'bare cvxpy':>11}"
+        f" {'ratio':>7} {'cold/bare':>9} {'|dK|/|K|':>9}"
     )
     for n_vertices, uncertain in CASES.items():
         cfg = config_for(uncertain)
@@ -95,7 +96,8 @@ def main() -> None:
         bare, K_bare = median_ms(lambda cfg=cfg: bare_cvxpy(cfg), args.repeats)
         dK = float(np.linalg.norm(result.K - K_bare) / np.linalg.norm(K_bare))  # type: ignore[attr-defined]
         print(
-            f"{n_vertices:>8} {cold:>8.1f} {ours:>11.1f} {solver_ms:>8.1f} {bare:>11.1f} {ours / bare:>7.2f} {dK:>9.1e}"
+            f"{n_vertices:>8} {cold:>8.1f} {ours:>11.1f} {solver_ms:>8.1f} {bare:>11.1f}"
+            f" {ours / bare:>7.2f} {cold / bare:>9.2f} {dK:>9.1e}"
         )
     print("targets: <= 50 ms for 2 vertices; ratio design_lmi / bare <= 1.2")
     print("cold: first design_lmi call of that shape (builds and canonicalises the parametrised problem once)")
