@@ -241,6 +241,7 @@ _CSV_COLUMNS: tuple[tuple[str, str, int | None], ...] = (
     ("reference_ac_m", "reference", 0),
     ("reference_pc_m", "reference", 1),
     ("voltage_v", "voltage", None),
+    ("voltage_applied_v", "voltage_applied", None),
     ("voltage_cmd_v", "voltage_cmd", None),
     ("feedback_v", "feedback", None),
     ("smc_v", "smc", None),

@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _row(k: int) -> tuple:  # type: ignore[type-arg]
     x = np.array([k * 1e-5, k * 2e-5, 0.01, 0.02])
-    return (k * 1e-3, k, (k, 2 * k), (x[0], x[1]), x, (0.1, 0.1), 0.5, 0.6, 0.4, 0.1, 0.01, 0, 1, 0, 1e-6, 2e-6)
+    return (k * 1e-3, k, (k, 2 * k), (x[0], x[1]), x, (0.1, 0.1), 0.5, 0.5, 0.6, 0.4, 0.1, 0.01, 0, 1, 0, 1e-6, 2e-6)
 
 
 def test_writer_thread_stores_every_ring_row_with_the_schema(tmp_path: Path) -> None:
@@ -85,7 +85,7 @@ WRITER = textwrap.dedent(
     rec.record_from(ring, flush_interval_s=0.1)
     k = 0
     while True:
-        row = (k * 1e-3, k, (k, k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 0.0, 0.0, 0.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0)
+        row = (k * 1e-3, k, (k, k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0)
         ring.push(row)
         k += 1
         if k == 2000:

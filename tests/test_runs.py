@@ -35,6 +35,7 @@ def _step_run(runs: Path, run_id: str, status: str = "completed") -> Path:
                 1.0,
                 1.0,
                 1.0,
+                1.0,
                 0.0,
                 0.0,
                 0,

@@ -60,7 +60,7 @@ def test_parse_sequence() -> None:
 
 
 def _row(k: int) -> tuple:  # type: ignore[type-arg]
-    return (k * 1e-3, k, (k, -k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 1.0, 1.0, 1.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0)
+    return (k * 1e-3, k, (k, -k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0)
 
 
 def test_ring_readers_get_every_row_in_order() -> None:

@@ -146,7 +146,16 @@ def _run(args: argparse.Namespace) -> int:
     from rig.runtime.session import RunSession
 
     backend = make_backend(
-        args.backend, args.device, plant_config, spec.rate_hz, args.seed, paced=True, sim_settings=sim_settings
+        args.backend,
+        args.device,
+        config,
+        spec.rate_hz,
+        args.seed,
+        paced=True,
+        sim_settings=sim_settings,
+        sim_plant=plant_config.plant,
+        baud=args.baud,
+        watchdog_ms=args.watchdog_ms,
     )
     base_attrs = {
         "backend": args.backend,

@@ -45,6 +45,8 @@ from rig.runtime.safety import HostWatchdog, SafetySupervisor
 
 #: Default spin stretch before each deadline, s (sleep covers the rest of the period).
 DEFAULT_SPIN_S: float = 300e-6
+#: After a trip, the loop keeps recording the coast-down at 0 V for this long, s.
+DEFAULT_POST_FAULT_S: float = 0.5
 #: Switch interval used during a run, s (Python's default is 5 ms).
 RUN_SWITCH_INTERVAL_S: float = 100e-6
 
@@ -167,6 +169,8 @@ class ControlLoop:
         rate_hz: the loop rate, Hz (defaults to ``1 / stack.period_s``).
         spin_s: spin stretch before each deadline (host-clocked), s.
         on_tick: optional cheap callback ``(tick)`` after each publish (tests); must not block.
+        post_fault_s: after a trip, keep reading and recording (0 V, disarmed) this long, s, so the
+            run shows the coast-down; a stop request or a backend fault ends it sooner.
     """
 
     def __init__(
@@ -180,6 +184,7 @@ class ControlLoop:
         rate_hz: float | None = None,
         spin_s: float = DEFAULT_SPIN_S,
         on_tick: Callable[[int], None] | None = None,
+        post_fault_s: float = DEFAULT_POST_FAULT_S,
     ) -> None:
         self.backend = backend
         self.stack = stack
@@ -190,6 +195,7 @@ class ControlLoop:
         self.period_s = 1.0 / self.rate_hz
         self.spin_s = spin_s
         self.on_tick = on_tick
+        self.post_fault_s = float(post_fault_s)
         self.m_per_count = supervisor.limits.m_per_count
         self._stop_reason: str | None = None
         self._thread: threading.Thread | None = None
@@ -300,6 +306,8 @@ class ControlLoop:
         t0_device: float | None = None
         arrival_offset_ns: int | None = None
         last_seq: int | None = None
+        fault_t_s: float | None = None
+        post_fault_s = self.post_fault_s
         tick = 0
         while True:
             if device_clocked:
@@ -347,6 +355,7 @@ class ControlLoop:
                     x_est,
                     (reference_m, reference_m),
                     voltage,
+                    sample.applied_voltage,
                     out.voltage_cmd,
                     out.feedback,
                     out.smc,
@@ -363,16 +372,20 @@ class ControlLoop:
             if on_tick is not None:
                 on_tick(tick)
             if supervisor.faulted:
-                return RunStatus.FAULTED
-            if self._stop_reason is not None:
+                if fault_t_s is None:  # the trip tick: 0 V was just written; disarm now
+                    fault_t_s = t_s
+                    self._emergency_disarm()
+                if self._stop_reason is not None or t_s - fault_t_s >= post_fault_s:
+                    return RunStatus.FAULTED
+                # else: keep recording the coast-down at 0 V for post_fault_s
+            elif self._stop_reason is not None:
                 return RunStatus.STOPPED
-            if t_s >= end_s:
+            elif t_s >= end_s:
                 return RunStatus.COMPLETED
             if not device_clocked:
                 missed = pacer.advance(clock_ns())
                 if missed:
                     self.missed_periods += missed
                     self.overrun_events += 1
-                    supervisor.note_missed_periods(tick, missed)
-                    if supervisor.faulted:
-                        return RunStatus.FAULTED
+                    if fault_t_s is None:
+                        supervisor.note_missed_periods(tick, missed)

@@ -22,6 +22,7 @@ TICK_DTYPE = np.dtype(
         ("state", np.float64, (4,)),  # estimated state [x_ac, x_pc, v_ac, v_pc], m and m/s
         ("reference", np.float64, (2,)),  # reference of both carts, m
         ("voltage", np.float64),  # voltage written to the backend, V (0 once tripped)
+        ("voltage_applied", np.float64),  # the voltage the device reports applying at this sample, V
         ("voltage_cmd", np.float64),  # controller command before the limit, V
         ("feedback", np.float64),  # linear part -K (x - x_ref), V
         ("smc", np.float64),  # switching part of eq. (25)/(29), V

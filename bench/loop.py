@@ -1,0 +1,347 @@
+"""Benchmark of the control loop's timing on the simulated rig, against a bare deadline loop.
+
+    .venv/bin/python bench/loop.py [--seconds 30] [--rates 1000,500] [--no-load]
+
+For each rate (Hz), paced by the host clock:
+
+1. ``bare``: a deadline loop that does nothing (the best Python does on this machine), in this process;
+2. ``sim``: a full run (`RunSession`: SimBackend, ControlStack, supervisor, ring, HDF5 writer), in this process;
+3. under load (unless ``--no-load``; needs ``rig serve``): `rig serve --no-viser` runs the loop in its
+   controller process; a load process sends 50 REST requests/s (GET /api/status) and keeps 3 WebSocket
+   clients on /api/live; a maneuver runs through POST /api/maneuvers; then a bare loop runs in a
+   separate process under the same load, as that case's baseline.
+
+Prints lateness p50/p99/p99.9/max, overruns (missed periods, % of periods), compute-time p99, and for
+the runs the writer thread's CPU and the file size per 10 s. Targets (issue 5): lateness p99 <= 2x the
+bare loop's and < 200 us; overruns < 0.1 % under load; compute p99 < 100 us. Figures only: nothing
+here asserts timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from rig.runtime.loop import DEFAULT_SPIN_S, RUN_SWITCH_INTERVAL_S, DeadlineClock  # noqa: E402
+
+
+# ---------------------------------------------------------------------------------------------
+def bare_loop(rate_hz: float, seconds: float) -> dict[str, Any]:
+    """A deadline loop that does nothing per tick: lateness (s) and missed periods."""
+    import gc
+
+    n = round(rate_hz * seconds)
+    lateness = np.empty(n)
+    clock = DeadlineClock(1.0 / rate_hz, DEFAULT_SPIN_S)
+    missed = 0
+    old = sys.getswitchinterval()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    sys.setswitchinterval(RUN_SWITCH_INTERVAL_S)
+    try:
+        for k in range(n):
+            lateness[k] = clock.wait() * 1e-9
+            missed += clock.advance(time.perf_counter_ns())
+    finally:
+        sys.setswitchinterval(old)
+        gc.enable()
+        gc.unfreeze()
+    return {"lateness": lateness, "compute": None, "ticks": n, "missed": missed}
+
+
+def _bare_in_child(rate_hz: float, seconds: float, conn: Any) -> None:
+    r = bare_loop(rate_hz, seconds)
+    conn.send(r)
+    conn.close()
+
+
+def bare_loop_in_process(rate_hz: float, seconds: float) -> dict[str, Any]:
+    """:func:`bare_loop` in a fresh process (the baseline under load)."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_bare_in_child, args=(rate_hz, seconds, child))
+    p.start()
+    result = parent.recv()
+    p.join()
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+def sim_run(rate_hz: float, seconds: float, runs_dir: Path) -> dict[str, Any]:
+    """A full host-paced run on the simulated rig in this process; figures read back from its file."""
+    import h5py
+
+    from rig.control.stack import ControllerSpec
+    from rig.hal.factory import make_backend
+    from rig.params import Config
+    from rig.runtime.maneuver import Maneuver
+    from rig.runtime.safety import SafetyLimits
+    from rig.runtime.session import RunSession
+    from rig.sim.plant import SimSettings
+
+    config = Config()
+    backend = make_backend("sim", None, config, rate_hz, 0, paced=True, sim_settings=SimSettings())
+    if backend.state.value == "closed":
+        backend.open()
+    try:
+        session = RunSession(backend, config, runs_dir, rate_hz=rate_hz)
+        # A generous miss budget: the benchmark measures misses, it must not stop at the first burst.
+        limits = SafetyLimits(max_miss_s=5.0, miss_budget_fraction=1.0)
+        session.start(ControllerSpec(rate_hz=rate_hz), Maneuver.step(0.1, seconds), limits)
+        outcome = session.wait()
+    finally:
+        backend.close()
+    assert outcome is not None
+    with h5py.File(outcome.path, "r") as h5:
+        lateness, compute = h5["lateness"][()], h5["compute_time"][()]
+    return {
+        "lateness": lateness,
+        "compute": compute,
+        "ticks": outcome.loop["ticks"],
+        "missed": outcome.loop["missed_periods"],
+        "status": outcome.status,
+        "writer_cpu_s": outcome.writer["writer_cpu_s"],
+        "file_bytes": outcome.writer["file_bytes"],
+        "duration_s": seconds,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _http(method: str, url: str, body: dict[str, Any] | None = None, timeout: float = 30.0) -> Any:
+    import httpx
+
+    r = httpx.request(method, url, json=body, timeout=timeout)
+    r.raise_for_status()
+    return r.json()
+
+
+def load_generator(base_url: str, stop_file: str) -> None:
+    """50 GET /api/status per second and 3 WebSocket clients on /api/live, until ``stop_file`` exists."""
+    import httpx
+    import websockets
+
+    ws_url = base_url.replace("http://", "ws://") + "/api/live"
+    counts = {"rest": 0, "rest_errors": 0, "ws_messages": 0}
+
+    async def rest() -> None:
+        async with httpx.AsyncClient(timeout=10.0) as client:
+            period = 1.0 / 50.0
+            t_next = time.monotonic()
+            while not os.path.exists(stop_file):
+                try:
+                    r = await client.get(base_url + "/api/status")
+                    counts["rest"] += 1
+                    if r.status_code != 200:
+                        counts["rest_errors"] += 1
+                except httpx.HTTPError:
+                    counts["rest_errors"] += 1
+                t_next += period
+                await asyncio.sleep(max(0.0, t_next - time.monotonic()))
+
+    async def ws_client() -> None:
+        async with websockets.connect(ws_url, max_size=None) as ws:
+            while not os.path.exists(stop_file):
+                try:
+                    await asyncio.wait_for(ws.recv(), timeout=0.5)
+                    counts["ws_messages"] += 1
+                except TimeoutError:
+                    pass
+
+    async def main() -> None:
+        await asyncio.gather(rest(), *(ws_client() for _ in range(3)))
+
+    asyncio.run(main())
+    print(json.dumps(counts), flush=True)
+
+
+def loaded_case(
+    rate_hz: float, seconds: float, runs_dir: Path
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """(run under load, bare loop under load, load counters) with `rig serve` in a subprocess."""
+    import h5py
+
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rig.cli",
+            "serve",
+            "--no-viser",
+            "--port",
+            str(port),
+            "--runs",
+            str(runs_dir),
+            "--rate",
+            str(rate_hz),
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    stop_file = str(runs_dir / f"stop-load-{port}")
+    load: subprocess.Popen[str] | None = None
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                _http("GET", base + "/api/status", timeout=2.0)
+                break
+            except Exception as exc:
+                if server.poll() is not None or time.monotonic() > deadline:
+                    err = server.stderr.read() if server.stderr else ""
+                    raise RuntimeError(f"rig serve did not come up: {err}") from exc
+                time.sleep(0.5)
+        load = subprocess.Popen(
+            [sys.executable, __file__, "--load-generator", base, "--stop-file", stop_file],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(2.0)  # the load settles
+        run_id = _http("POST", base + "/api/maneuvers", {"reference": 0.1, "duration": seconds})["run_id"]
+        time.sleep(seconds)
+        while _http("GET", base + "/api/status").get("state") == "running":
+            time.sleep(0.5)
+        time.sleep(1.0)  # the file is closed after the loop ends
+        bare = bare_loop_in_process(rate_hz, seconds)
+        Path(stop_file).touch()
+        out, _ = load.communicate(timeout=30)
+        counters = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+        counters["seconds"] = seconds + 3.0 + seconds
+    finally:
+        Path(stop_file).touch()
+        if load is not None and load.poll() is None:
+            load.kill()
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+    path = next(runs_dir.glob(f"{run_id}*.h5"))
+    with h5py.File(path, "r") as h5:
+        loop = json.loads(h5.attrs["loop"])
+        writer = json.loads(h5.attrs["writer"])
+        run = {
+            "lateness": h5["lateness"][()],
+            "compute": h5["compute_time"][()],
+            "ticks": loop["ticks"],
+            "missed": loop["missed_periods"],
+            "status": str(h5.attrs["status"]),
+            "writer_cpu_s": writer["writer_cpu_s"],
+            "file_bytes": path.stat().st_size,
+            "duration_s": seconds,
+        }
+    return run, bare, counters
+
+
+# ---------------------------------------------------------------------------------------------
+def row(name: str, r: dict[str, Any]) -> str:
+    lat = np.asarray(r["lateness"]) * 1e6
+    p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+    periods = r["ticks"] + r["missed"]
+    pct = 100.0 * r["missed"] / max(periods, 1)
+    comp = "" if r.get("compute") is None else f"{np.percentile(np.asarray(r['compute']) * 1e6, 99):9.1f}"
+    extra = ""
+    if "writer_cpu_s" in r:
+        per10 = 10.0 / r["duration_s"]
+        extra = (
+            f"  writer {r['writer_cpu_s'] * per10 * 1e3:6.1f} ms CPU/10s  {r['file_bytes'] * per10 / 1e6:5.2f} MB/10s"
+        )
+        extra += f"  [{r['status']}]"
+    return f"  {name:<16}{p50:8.1f}{p99:8.1f}{p999:9.1f}{lat.max():9.1f}{r['missed']:8d}{pct:8.3f}%{comp:>10}{extra}"
+
+
+def verdict(rate: float, bare: dict[str, Any], run: dict[str, Any], loaded: bool) -> str:
+    b99 = float(np.percentile(bare["lateness"], 99))
+    r99 = float(np.percentile(run["lateness"], 99))
+    c99 = float(np.percentile(run["compute"], 99))
+    periods = run["ticks"] + run["missed"]
+    over = run["missed"] / max(periods, 1)
+    checks = [
+        f"p99 {r99 * 1e6:.0f} us vs 2x bare {2 * b99 * 1e6:.0f} us: {'ok' if r99 <= 2 * b99 else 'MISSED'}",
+        f"p99 < 200 us: {'ok' if r99 < 200e-6 else 'MISSED'}",
+        f"compute p99 {c99 * 1e6:.0f} us < 100 us: {'ok' if c99 < 100e-6 else 'MISSED'}",
+    ]
+    if loaded:
+        checks.append(f"overruns {100 * over:.3f} % < 0.1 %: {'ok' if over < 1e-3 else 'MISSED'}")
+    return f"  targets @ {rate:g} Hz{' under load' if loaded else ''}: " + "; ".join(checks)
+
+
+HEADER = (
+    f"  {'case':<16}{'p50':>8}{'p99':>8}{'p99.9':>9}{'max':>9}{'missed':>8}{'missed':>9}{'comp p99':>10}"
+    "\n  " + " " * 16 + f"{'us':>8}{'us':>8}{'us':>9}{'us':>9}{'periods':>8}{'':>9}{'us':>10}"
+)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=30.0, help="length of each case, s (default 30)")
+    ap.add_argument("--rates", default="1000,500", help="loop rates, Hz (default 1000,500)")
+    ap.add_argument("--no-load", action="store_true", help="skip the cases under server load")
+    ap.add_argument("--load-generator", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--stop-file", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.load_generator:
+        load_generator(args.load_generator, args.stop_file)
+        return 0
+    rates = [float(r) for r in args.rates.split(",")]
+    have_serve = (REPO / "server" / "serving.py").exists()
+    print(
+        f"bench/loop.py: {args.seconds:g} s per case, host-paced, spin {DEFAULT_SPIN_S * 1e6:.0f} us, "
+        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
+    )
+    with tempfile.TemporaryDirectory(prefix="rig-bench-") as tmp:
+        for rate in rates:
+            print(f"\n== {rate:g} Hz (period {1e6 / rate:.0f} us)")
+            print(HEADER)
+            bare = bare_loop(rate, args.seconds)
+            print(row("bare idle", bare), flush=True)
+            sim = sim_run(rate, args.seconds, Path(tmp))
+            print(row("sim idle", sim), flush=True)
+            print(verdict(rate, bare, sim, loaded=False))
+            if args.no_load:
+                continue
+            if not have_serve:
+                print("  (under load: skipped, `rig serve` does not exist yet)")
+                continue
+            run, bare_loaded, counters = loaded_case(rate, args.seconds, Path(tmp))
+            print(row("bare under load", bare_loaded))
+            print(row("serve under load", run))
+            rest_rate = counters.get("rest", 0) / max(counters.get("seconds", 1.0), 1e-9)
+            print(
+                f"  load: {rest_rate:.0f} REST req/s ({counters.get('rest_errors', 0)} errors), "
+                f"{counters.get('ws_messages', 0)} WebSocket messages on 3 clients"
+            )
+            print(verdict(rate, bare_loaded, run, loaded=True), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
