@@ -85,7 +85,7 @@ WRITER = textwrap.dedent(
     rec.record_from(ring, flush_interval_s=0.1)
     k = 0
     while True:
-        row = (k * 1e-3, k, (k, k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 1, 0, 0.0, 0.0)
+        row = (k * 1e-3, k, (k, k), (0.0, 0.0), np.zeros(4), (0.1, 0.1), *([0.0] * 6), 0, 1, 0, 0.0, 0.0)
         ring.push(row)
         k += 1
         if k == 2000:
