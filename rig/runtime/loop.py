@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rig.hal.base import Backend, BackendError, BackendFault, BackendTimeout, Command
+from rig.hal.base import Backend, BackendError, BackendFault, BackendState, BackendTimeout, Command
 from rig.runtime.maneuver import Maneuver
 from rig.runtime.ring import TickRing
 from rig.runtime.safety import HostWatchdog, SafetySupervisor
@@ -285,6 +285,10 @@ class ControlLoop:
         try:
             if self._last_seq is not None:
                 self.backend.write(Command(0.0, self._last_seq))
+                if not self.backend.device_clocked and self.backend.state is BackendState.ARMED:
+                    # A host-clocked backend applies an answer at its next sample: take one, so the
+                    # output it holds while idle is 0 V, not the run's last command.
+                    self.backend.read(1.0)
         except BackendError:
             pass
         self._emergency_disarm()
