@@ -33,7 +33,6 @@ Control law (``control_law``), with error ``e = x - x_ref``:
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit
 
 EST_DERIVATIVE = 0
@@ -75,7 +74,138 @@ OUT_SMC_ACTIVE = 6
 OUT_SIZE = 7
 
 
-@njit(cache=True)
+_JIT = {"cache": True, "error_model": "numpy", "inline": "always"}
+
+
+@njit(**_JIT)
+def estimate(kind, es, est_par, est_mat, counts_ac, counts_pc, u_prev):
+    """One estimator step on the state tuple ``es = (p_ac, p_pc, v_ac, v_pc, initialised)``; returns the new one.
+
+    The first step (``initialised == 0``) starts at rest at the measured positions.
+    """
+    m_per_count = est_par[2]
+    p_ac = counts_ac * m_per_count
+    p_pc = counts_pc * m_per_count
+    if es[4] < 0.5:
+        return (p_ac, p_pc, 0.0, 0.0, 1.0)
+    if kind == EST_DERIVATIVE:
+        a = est_par[0]
+        g = est_par[1]
+        return (p_ac, p_pc, a * es[2] + g * (p_ac - es[0]), a * es[3] + g * (p_pc - es[1]), 1.0)
+    em = est_mat
+    xp0 = em[0, 0] * es[0] + em[0, 1] * es[1] + em[0, 2] * es[2] + em[0, 3] * es[3] + em[0, 4] * u_prev
+    xp1 = em[1, 0] * es[0] + em[1, 1] * es[1] + em[1, 2] * es[2] + em[1, 3] * es[3] + em[1, 4] * u_prev
+    xp2 = em[2, 0] * es[0] + em[2, 1] * es[1] + em[2, 2] * es[2] + em[2, 3] * es[3] + em[2, 4] * u_prev
+    xp3 = em[3, 0] * es[0] + em[3, 1] * es[1] + em[3, 2] * es[2] + em[3, 3] * es[3] + em[3, 4] * u_prev
+    r_ac = p_ac - xp0
+    r_pc = p_pc - xp1
+    return (
+        xp0 + em[0, 5] * r_ac + em[0, 6] * r_pc,
+        xp1 + em[1, 5] * r_ac + em[1, 6] * r_pc,
+        xp2 + em[2, 5] * r_ac + em[2, 6] * r_pc,
+        xp3 + em[3, 5] * r_ac + em[3, 6] * r_pc,
+        1.0,
+    )
+
+
+@njit(**_JIT)
+def law(cs, cp, x0, x1, x2, x3, r0, r1, r2, r3):
+    """One control step (see the module docstring) on the controller-state tuple ``cs`` (CS_SIZE floats).
+
+    Returns ``(cs_new, (voltage, voltage_cmd, feedback, smc, sliding, saturated, smc_active))``.
+    """
+    e0 = x0 - r0
+    e1 = x1 - r1
+    e2 = x2 - r2
+    e3 = x3 - r3
+    fb = -(cp[CP_K] * e0 + cp[CP_K + 1] * e1 + cp[CP_K + 2] * e2 + cp[CP_K + 3] * e3)
+    a0, a1, a2, a3 = cs[CS_E0], cs[CS_E0 + 1], cs[CS_E0 + 2], cs[CS_E0 + 3]
+    s0, s1, s2, s3 = cs[CS_SUM], cs[CS_SUM + 1], cs[CS_SUM + 2], cs[CS_SUM + 3]
+    active = cs[CS_ACTIVE] > 0.5
+    init = cs[CS_INIT] > 0.5
+    smc = 0.0
+    omega = 0.0
+    if cp[CP_SMC_ON] > 0.5:
+        restart = False
+        if not init or r0 != cs[CS_REF] or r1 != cs[CS_REF + 1] or r2 != cs[CS_REF + 2] or r3 != cs[CS_REF + 3]:
+            restart = True
+            init = True
+            active = True
+        band = cp[CP_BAND]
+        if band > 0.0:
+            if active and abs(e0) <= band and abs(e1) <= band:
+                active = False
+            elif not active and (abs(e0) > cp[CP_BAND_EXIT] or abs(e1) > cp[CP_BAND_EXIT]):
+                active = True
+                restart = True
+        if restart:
+            a0, a1, a2, a3 = e0, e1, e2, e3
+            s0, s1, s2, s3 = 0.0, 0.0, 0.0, 0.0
+        omega = (
+            cp[CP_XI] * (e0 - a0)
+            + cp[CP_XI + 1] * (e1 - a1)
+            + cp[CP_XI + 2] * (e2 - a2)
+            + cp[CP_XI + 3] * (e3 - a3)
+            - cp[CP_XI_PHI] * s0
+            - cp[CP_XI_PHI + 1] * s1
+            - cp[CP_XI_PHI + 2] * s2
+            - cp[CP_XI_PHI + 3] * s3
+        )
+        s0 += e0
+        s1 += e1
+        s2 += e2
+        s3 += e3
+        if active:
+            sat = omega / cp[CP_BOUNDARY]
+            if sat > 1.0:
+                sat = 1.0
+            elif sat < -1.0:
+                sat = -1.0
+            smc = -cp[CP_Q] * sat
+    u = fb + smc
+    u_max = cp[CP_U_MAX]
+    v = u
+    saturated = 0.0
+    if v > u_max:
+        v = u_max
+        saturated = 1.0
+    elif v < -u_max:
+        v = -u_max
+        saturated = 1.0
+    cs_new = (
+        a0, a1, a2, a3, s0, s1, s2, s3, r0, r1, r2, r3,
+        1.0 if active else 0.0, 1.0 if init else 0.0,
+    )  # fmt: skip
+    return cs_new, (v, u, fb, smc, omega, saturated, 1.0 if active else 0.0)
+
+
+@njit(**_JIT)
+def load_cs(cs):
+    """The controller-state tuple from its array."""
+    return (
+        cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6], cs[7], cs[8], cs[9], cs[10], cs[11], cs[12], cs[13],
+    )  # fmt: skip
+
+
+@njit(**_JIT)
+def store_cs(cs, t) -> None:
+    """Write the controller-state tuple ``t`` into its array."""
+    for i in range(CS_SIZE):
+        cs[i] = t[i]
+
+
+@njit(cache=True, error_model="numpy")
+def estimator_update(kind, est_state, est_par, est_mat, counts_ac, counts_pc, u_prev, x_out) -> None:
+    """:func:`estimate` on the array form (``est_state`` (5,)); writes ``x_out`` (4,)."""
+    es = (est_state[0], est_state[1], est_state[2], est_state[3], est_state[4])
+    es = estimate(kind, es, est_par, est_mat, counts_ac, counts_pc, u_prev)
+    for i in range(ES_SIZE):
+        est_state[i] = es[i]
+    for i in range(4):
+        x_out[i] = es[i]
+
+
+@njit(cache=True, error_model="numpy")
 def estimator_reset(kind, est_state, counts_ac, counts_pc, m_per_count) -> None:
     """Start an estimator at rest at the positions the counts give."""
     est_state[0] = counts_ac * m_per_count
@@ -85,111 +215,25 @@ def estimator_reset(kind, est_state, counts_ac, counts_pc, m_per_count) -> None:
     est_state[4] = 1.0
 
 
-@njit(cache=True)
-def estimator_update(kind, est_state, est_par, est_mat, counts_ac, counts_pc, u_prev, x_out) -> None:
-    """One estimator step from the encoder counts (and, for Kalman, the previous voltage); writes x_out (4,)."""
-    m_per_count = est_par[2]
-    p_ac = counts_ac * m_per_count
-    p_pc = counts_pc * m_per_count
-    if est_state[4] < 0.5:
-        estimator_reset(kind, est_state, counts_ac, counts_pc, m_per_count)
-    elif kind == EST_DERIVATIVE:
-        a = est_par[0]
-        g = est_par[1]
-        est_state[2] = a * est_state[2] + g * (p_ac - est_state[0])
-        est_state[3] = a * est_state[3] + g * (p_pc - est_state[1])
-        est_state[0] = p_ac
-        est_state[1] = p_pc
-    else:
-        xp0 = est_mat[0, 4] * u_prev
-        xp1 = est_mat[1, 4] * u_prev
-        xp2 = est_mat[2, 4] * u_prev
-        xp3 = est_mat[3, 4] * u_prev
-        for c in range(4):
-            s = est_state[c]
-            xp0 += est_mat[0, c] * s
-            xp1 += est_mat[1, c] * s
-            xp2 += est_mat[2, c] * s
-            xp3 += est_mat[3, c] * s
-        r_ac = p_ac - xp0
-        r_pc = p_pc - xp1
-        est_state[0] = xp0 + est_mat[0, 5] * r_ac + est_mat[0, 6] * r_pc
-        est_state[1] = xp1 + est_mat[1, 5] * r_ac + est_mat[1, 6] * r_pc
-        est_state[2] = xp2 + est_mat[2, 5] * r_ac + est_mat[2, 6] * r_pc
-        est_state[3] = xp3 + est_mat[3, 5] * r_ac + est_mat[3, 6] * r_pc
-    for i in range(4):
-        x_out[i] = est_state[i]
-
-
-@njit(cache=True)
-def _restart_surface(cs, e) -> None:
-    for i in range(4):
-        cs[CS_E0 + i] = e[i]
-        cs[CS_SUM + i] = 0.0
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def control_law(cs, cp, x_est, ref, out) -> None:
-    """One control step (see module docstring); updates the controller state ``cs``, writes ``out``."""
-    e = np.empty(4)
-    fb = 0.0
-    for i in range(4):
-        e[i] = x_est[i] - ref[i]
-        fb -= cp[CP_K + i] * e[i]
-    smc = 0.0
-    omega = 0.0
-    active = False
-    if cp[CP_SMC_ON] > 0.5:
-        ref_changed = False
-        for i in range(4):
-            if ref[i] != cs[CS_REF + i]:
-                ref_changed = True
-            cs[CS_REF + i] = ref[i]
-        if cs[CS_INIT] < 0.5 or ref_changed:
-            _restart_surface(cs, e)
-            cs[CS_INIT] = 1.0
-            cs[CS_ACTIVE] = 1.0
-        active = cs[CS_ACTIVE] > 0.5
-        band = cp[CP_BAND]
-        if band > 0.0:
-            if active and abs(e[0]) <= band and abs(e[1]) <= band:
-                active = False
-            elif not active and (abs(e[0]) > cp[CP_BAND_EXIT] or abs(e[1]) > cp[CP_BAND_EXIT]):
-                active = True
-                _restart_surface(cs, e)
-            cs[CS_ACTIVE] = 1.0 if active else 0.0
-        for i in range(4):
-            omega += cp[CP_XI + i] * (e[i] - cs[CS_E0 + i]) - cp[CP_XI_PHI + i] * cs[CS_SUM + i]
-        for i in range(4):
-            cs[CS_SUM + i] += e[i]
-        if active:
-            s = omega / cp[CP_BOUNDARY]
-            if s > 1.0:
-                s = 1.0
-            elif s < -1.0:
-                s = -1.0
-            smc = -cp[CP_Q] * s
-    u = fb + smc
-    u_max = cp[CP_U_MAX]
-    saturated = False
-    v = u
-    if v > u_max:
-        v = u_max
-        saturated = True
-    elif v < -u_max:
-        v = -u_max
-        saturated = True
-    out[OUT_VOLTAGE] = v
-    out[OUT_VOLTAGE_CMD] = u
-    out[OUT_FEEDBACK] = fb
-    out[OUT_SMC] = smc
-    out[OUT_SLIDING] = omega
-    out[OUT_SATURATED] = 1.0 if saturated else 0.0
-    out[OUT_SMC_ACTIVE] = 1.0 if active else 0.0
+    """:func:`law` on the array form (``cs`` (CS_SIZE,), ``x_est`` (4,), ``ref`` (4,)); writes ``out``."""
+    t, o = law(load_cs(cs), cp, x_est[0], x_est[1], x_est[2], x_est[3], ref[0], ref[1], ref[2], ref[3])
+    store_cs(cs, t)
+    for i in range(OUT_SIZE):
+        out[i] = o[i]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def stack_step(kind, est_state, est_par, est_mat, counts_ac, counts_pc, u_prev, cs, cp, ref, x_out, out) -> None:
     """The whole per-tick computation from counts: estimator, then control law (writes ``x_out``, ``out``)."""
-    estimator_update(kind, est_state, est_par, est_mat, counts_ac, counts_pc, u_prev, x_out)
-    control_law(cs, cp, x_out, ref, out)
+    es = (est_state[0], est_state[1], est_state[2], est_state[3], est_state[4])
+    es = estimate(kind, es, est_par, est_mat, counts_ac, counts_pc, u_prev)
+    for i in range(ES_SIZE):
+        est_state[i] = es[i]
+    for i in range(4):
+        x_out[i] = es[i]
+    t, o = law(load_cs(cs), cp, es[0], es[1], es[2], es[3], ref[0], ref[1], ref[2], ref[3])
+    store_cs(cs, t)
+    for i in range(OUT_SIZE):
+        out[i] = o[i]

@@ -20,12 +20,11 @@ So a stuck cart never chatters and no zero-velocity window needs tuning.
 
 Arrays (all float64):
 
-* ``x`` (n,): n = 4 ``[x_ac, x_pc, v_ac, v_pc]`` or n = 5 with the motor current ``i`` (A).
+* ``x`` (5,): ``[x_ac, x_pc, v_ac, v_pc, i]`` (m, m/s, A); without motor electrics ``i`` stays 0.
 * ``aux`` (AUX_SIZE,): per-plant bookkeeping, indices ``AUX_*``.
 * ``vbuf`` (>= 1,): the input-delay line of sub-step voltages.
-* ``phi`` (n, n), ``gam`` (n, 3): the sub-step discretisation (columns: V, f_ac, f_pc).
+* ``phi`` (5, 5), ``gam`` (5, 3): the sub-step discretisation (columns: V, f_ac, f_pc).
 * ``par`` (PAR_SIZE,): friction levels, disturbance, limits, indices ``PAR_*``.
-* ``work`` (n,): scratch.
 """
 
 from __future__ import annotations
@@ -53,8 +52,11 @@ PAR_STOP = 7  #: end stops at +- this position, m (<= 0: none)
 PAR_SIZE = 8
 
 
-@njit(cache=True)
-def _friction(v_trial: float, g: float, stuck: bool, f_coulomb: float, f_break: float) -> tuple[float, bool]:
+_JIT = {"cache": True, "error_model": "numpy", "inline": "always"}
+
+
+@njit(**_JIT)
+def _friction(v_trial, g, stuck, f_coulomb, f_break):
     """Friction force over one sub-step and whether the cart ends at rest (implicit stick-slip)."""
     bound = f_break if stuck else f_coulomb
     if bound <= 0.0:
@@ -66,72 +68,117 @@ def _friction(v_trial: float, g: float, stuck: bool, f_coulomb: float, f_break: 
     return f_coulomb, False
 
 
-@njit(cache=True)
-def plant_substep(x, aux, phi, gam, par, v_motor, work) -> None:
-    """Advance one plant by one sub-step with ``v_motor`` (V) at the motor terminals; in place."""
-    n = x.shape[0]
+@njit(**_JIT)
+def _row(phi, gam, r, x0, x1, x2, x3, x4, u0, u1, u2):
+    return (
+        phi[r, 0] * x0
+        + phi[r, 1] * x1
+        + phi[r, 2] * x2
+        + phi[r, 3] * x3
+        + phi[r, 4] * x4
+        + gam[r, 0] * u0
+        + gam[r, 1] * u1
+        + gam[r, 2] * u2
+    )
+
+
+@njit(**_JIT)
+def substep(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, v_motor):
+    """One sub-step with ``v_motor`` (V) at the motor terminals, on scalars (kept in registers by callers).
+
+    Returns the new ``(x0, x1, x2, x3, x4, stuck_ac, stuck_pc)``; state
+    ``[x_ac, x_pc, v_ac, v_pc, i]``, the current stays 0 without motor electrics.
+    """
     d_ac = par[PAR_DIST_AC]
     d_pc = par[PAR_DIST_PC]
-    for r in range(n):
-        acc = gam[r, 0] * v_motor + gam[r, 1] * d_ac + gam[r, 2] * d_pc
-        for c in range(n):
-            acc += phi[r, c] * x[c]
-        work[r] = acc
-    was_stuck_ac = aux[AUX_STUCK_AC] > 0.5
-    was_stuck_pc = aux[AUX_STUCK_PC] > 0.5
-    f_ac, stick_ac = _friction(work[2], gam[2, 1], was_stuck_ac, par[PAR_FC_AC], par[PAR_FS_AC])
-    f_pc, stick_pc = _friction(work[3], gam[3, 2], was_stuck_pc, par[PAR_FC_PC], par[PAR_FS_PC])
-    x0_ac = x[0]
-    x0_pc = x[1]
-    for r in range(n):
-        x[r] = work[r] + gam[r, 1] * f_ac + gam[r, 2] * f_pc
+    # the sub-step without friction, then the friction that the stick-slip rule picks (enters through gam[:, 1:])
+    w0 = _row(phi, gam, 0, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
+    w1 = _row(phi, gam, 1, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
+    w2 = _row(phi, gam, 2, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
+    w3 = _row(phi, gam, 3, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
+    w4 = _row(phi, gam, 4, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
+    f_ac, stick_ac = _friction(w2, gam[2, 1], stuck_ac, par[PAR_FC_AC], par[PAR_FS_AC])
+    f_pc, stick_pc = _friction(w3, gam[3, 2], stuck_pc, par[PAR_FC_PC], par[PAR_FS_PC])
+    n0 = w0 + gam[0, 1] * f_ac + gam[0, 2] * f_pc
+    n1 = w1 + gam[1, 1] * f_ac + gam[1, 2] * f_pc
+    n2 = w2 + gam[2, 1] * f_ac + gam[2, 2] * f_pc
+    n3 = w3 + gam[3, 1] * f_ac + gam[3, 2] * f_pc
+    n4 = w4 + gam[4, 1] * f_ac + gam[4, 2] * f_pc
     if stick_ac:
-        x[2] = 0.0
-        if was_stuck_ac:
-            x[0] = x0_ac
+        n2 = 0.0
+        if stuck_ac:
+            n0 = x0
     if stick_pc:
-        x[3] = 0.0
-        if was_stuck_pc:
-            x[1] = x0_pc
-    aux[AUX_STUCK_AC] = 1.0 if stick_ac else 0.0
-    aux[AUX_STUCK_PC] = 1.0 if stick_pc else 0.0
+        n3 = 0.0
+        if stuck_pc:
+            n1 = x1
     stop = par[PAR_STOP]
     if stop > 0.0:
-        for i in range(2):
-            if x[i] > stop:
-                x[i] = stop
-                if x[2 + i] > 0.0:
-                    x[2 + i] = 0.0
-            elif x[i] < -stop:
-                x[i] = -stop
-                if x[2 + i] < 0.0:
-                    x[2 + i] = 0.0
+        if n0 > stop:
+            n0 = stop
+            n2 = min(n2, 0.0)
+        elif n0 < -stop:
+            n0 = -stop
+            n2 = max(n2, 0.0)
+        if n1 > stop:
+            n1 = stop
+            n3 = min(n3, 0.0)
+        elif n1 < -stop:
+            n1 = -stop
+            n3 = max(n3, 0.0)
+    return n0, n1, n2, n3, n4, stick_ac, stick_pc
 
 
-@njit(cache=True)
-def plant_advance(x, aux, vbuf, phi, gam, par, v_cmd, n_sub, work) -> None:
-    """Hold the command ``v_cmd`` (V) for ``n_sub`` sub-steps: saturation, delay line, physics."""
-    v = v_cmd
-    v_lim = par[PAR_V_LIMIT]
+@njit(**_JIT)
+def saturate(v_cmd, v_lim):
+    """``v_cmd`` limited to +- ``v_lim`` (no limit when ``v_lim <= 0``)."""
     if v_lim > 0.0:
-        if v > v_lim:
-            v = v_lim
-        elif v < -v_lim:
-            v = -v_lim
-    n_delay = int(aux[AUX_DELAY_LEN])
+        if v_cmd > v_lim:
+            return v_lim
+        if v_cmd < -v_lim:
+            return -v_lim
+    return v_cmd
+
+
+@njit(**_JIT)
+def advance(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, head, vbuf, n_delay, phi, gam, par, v_cmd, n_sub):
+    """Hold ``v_cmd`` (V) for ``n_sub`` sub-steps: amplifier saturation, delay line, physics (scalars).
+
+    Returns ``(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, head, v_motor)``.
+    """
+    v = saturate(v_cmd, par[PAR_V_LIMIT])
+    v_motor = v
     for _ in range(n_sub):
         if n_delay > 0:
-            head = int(aux[AUX_DELAY_HEAD])
             v_motor = vbuf[head]
             vbuf[head] = v
-            aux[AUX_DELAY_HEAD] = float((head + 1) % n_delay)
-        else:
-            v_motor = v
-        aux[AUX_V_APPLIED] = v_motor
-        plant_substep(x, aux, phi, gam, par, v_motor, work)
+            head = (head + 1) % n_delay
+        x0, x1, x2, x3, x4, stuck_ac, stuck_pc = substep(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, v_motor)
+    return x0, x1, x2, x3, x4, stuck_ac, stuck_pc, head, v_motor
 
 
-@njit(cache=True)
-def encoder_counts(position_m: float, noise_m: float, m_per_count: float) -> int:
+@njit(cache=True, error_model="numpy")
+def plant_advance(x, aux, vbuf, phi, gam, par, v_cmd, n_sub) -> None:
+    """:func:`advance` on the array form of one plant (``x`` (5,), ``aux``), in place."""
+    x0, x1, x2, x3, x4, st_ac, st_pc, head, v_motor = advance(
+        x[0], x[1], x[2], x[3], x[4], aux[AUX_STUCK_AC] > 0.5, aux[AUX_STUCK_PC] > 0.5,
+        int(aux[AUX_DELAY_HEAD]), vbuf, int(aux[AUX_DELAY_LEN]), phi, gam, par, v_cmd, n_sub,
+    )  # fmt: skip
+    x[0], x[1], x[2], x[3], x[4] = x0, x1, x2, x3, x4
+    aux[AUX_STUCK_AC] = 1.0 if st_ac else 0.0
+    aux[AUX_STUCK_PC] = 1.0 if st_pc else 0.0
+    aux[AUX_DELAY_HEAD] = float(head)
+    aux[AUX_V_APPLIED] = v_motor
+
+
+@njit(cache=True, error_model="numpy")
+def batch_advance(X, AUX, VBUF, PHI, GAM, PAR, V, n_sub) -> None:
+    """:func:`plant_advance` for N plants (row i of every array is plant i), in place."""
+    for i in range(X.shape[0]):
+        plant_advance(X[i], AUX[i], VBUF[i], PHI[i], GAM[i], PAR[i], V[i], n_sub)
+
+
+@njit(**_JIT)
+def encoder_counts(position_m, noise_m, m_per_count):
     """What an incremental encoder reads at ``position_m`` (+ noise): the count cell it is in."""
     return int(np.floor((position_m + noise_m) / m_per_count + 1e-9))

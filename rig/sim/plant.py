@@ -139,26 +139,28 @@ def _check(name: str, value: float, *, allow_zero: bool) -> None:
 
 
 def continuous_model(p: PlantParams, settings: SimSettings) -> tuple[Array, Array]:
-    """Continuous ``(A, G)`` with inputs ``[V, f_ac, f_pc]`` (V, N, N); n = 5 with motor electrics, else 4."""
+    """Continuous ``(A, G)``, state ``[x_ac, x_pc, v_ac, v_pc, i]``, inputs ``[V, f_ac, f_pc]`` (V, N, N).
+
+    With motor electrics: ``L di/dt = V - R i - K_e v_ac`` and the force ``K_g K_t i / r_mp``.
+    Without: the physical model of :func:`rig.model.physical_model` (the current is
+    algebraic) and the fifth state is an unused 0.
+    """
+    A = np.zeros((5, 5))
+    G = np.zeros((5, 3))
+    G[2, 1] = 1.0 / p.m_ac
+    G[3, 2] = 1.0 / p.m_pc
     if not settings.motor_electrics:
-        A = physical_model(p).A
-        G = np.zeros((4, 3))
+        A[:4, :4] = physical_model(p).A
         G[2, 0] = p.motor_force_per_volt / p.m_ac
-        G[2, 1] = 1.0 / p.m_ac
-        G[3, 2] = 1.0 / p.m_pc
         return A, G
     L = settings.inductance_h
     force_per_amp = p.K_g * p.K_t / p.r_mp  # N/A
     emf_per_speed = p.K_g * p.K_m / p.r_mp  # V s/m
-    A = np.zeros((5, 5))
     A[0, 2] = A[1, 3] = 1.0
     A[2, 0], A[2, 1], A[2, 2], A[2, 4] = -p.K_s / p.m_ac, p.K_s / p.m_ac, -p.b_c / p.m_ac, force_per_amp / p.m_ac
     A[3, 0], A[3, 1], A[3, 3] = p.K_s / p.m_pc, -p.K_s / p.m_pc, -p.b_r / p.m_pc
     A[4, 2], A[4, 4] = -emf_per_speed / L, -p.R_m / L
-    G = np.zeros((5, 3))
     G[4, 0] = 1.0 / L
-    G[2, 1] = 1.0 / p.m_ac
-    G[3, 2] = 1.0 / p.m_pc
     return A, G
 
 
@@ -236,7 +238,6 @@ class Plant:
         self._phi, self._gam = discretised(plant, self.settings)
         self._par = kernel_params(self.settings)
         self._n = self._phi.shape[0]
-        self._work = np.zeros(self._n)
         self.reset()
 
     def reset(self, x0: Array | None = None) -> None:
@@ -259,7 +260,7 @@ class Plant:
             phi, gam = discretised(self.params, self.settings, duration_s / n_sub)
         else:
             phi, gam = self._phi, self._gam
-        k.plant_advance(self._x, self._aux, self._vbuf, phi, gam, self._par, float(voltage), n_sub, self._work)
+        k.plant_advance(self._x, self._aux, self._vbuf, phi, gam, self._par, float(voltage), n_sub)
         self._time_s += duration_s
 
     @property
@@ -275,7 +276,7 @@ class Plant:
     @property
     def current_a(self) -> float:
         """Motor current, A (algebraic (V - K_e v)/R without motor electrics)."""
-        if self._n == 5:
+        if self.settings.motor_electrics:
             return float(self._x[4])
         p = self.params
         return (self.applied_voltage - p.K_g * p.K_m / p.r_mp * self._x[2]) / p.R_m

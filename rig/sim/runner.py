@@ -28,7 +28,7 @@ from rig.sim.plant import SimSettings, discretised, initial_arrays, kernel_param
 
 Array = NDArray[np.float64]
 
-# columns of the per-tick record
+# columns of the full per-tick record
 R_STATE = 0  # 4: true state at t_k
 R_COUNTS = 4  # 2: encoder counts read at t_k
 R_EST = 6  # 4: the controller's state estimate
@@ -36,40 +36,116 @@ R_REF = 10  # reference of both carts, m
 R_OUT = 11  # OUT_SIZE: the control output (kernel order)
 R_V_APPLIED = R_OUT + ck.OUT_SIZE  # voltage at the motor terminals over [t_k, t_k+1), V (last sub-step)
 R_SIZE = R_V_APPLIED + 1
+# columns of the compact record (batch runs): x_ac, x_pc (true, m), voltage at the motor (V)
+C_SIZE = 3
+# run statistics over every tick
+ST_MAX_ABS_V = 0  # max |voltage at the motor|, V
+ST_SATURATED = 1  # ticks with the command limited
+ST_SWITCHES = 2  # sign changes of the SMC term
+ST_LAST_SIGN = 3  # bookkeeping: last nonzero sign of the SMC term
+ST_SIZE = 4
 
 
 @njit(cache=True)
-def run_kernel(x, aux, vbuf, phi, gam, par, n_sub, m_per_count, noise, ideal,
-               kind, est_state, est_par, est_mat, cs, cp, refs, rec) -> None:  # fmt: skip
-    """The closed loop over ``len(refs)`` ticks; fills ``rec`` (n_ticks, R_SIZE)."""
-    x_est = np.zeros(4)
-    out = np.zeros(ck.OUT_SIZE)
-    ref = np.zeros(4)
-    work = np.zeros(x.shape[0])
+def seed_noise(seed: int) -> None:
+    """Seed numba's generator (used for measurement noise inside the kernels)."""
+    np.random.seed(seed)
+
+
+@njit(cache=True, error_model="numpy")
+def run_kernel(x, aux, vbuf, phi, gam, par, n_sub, m_per_count, noise_std, ideal,
+               kind, est_state, est_par, est_mat, cs, cp, refs, rec, rec_every, stats) -> None:  # fmt: skip
+    """The closed loop over ``len(refs)`` ticks with every state in registers.
+
+    ``rec`` is either (n_ticks, R_SIZE), every column every tick, or
+    (n_ticks // rec_every, C_SIZE), the compact record. ``stats`` (ST_SIZE,)
+    accumulates over every tick. Arrays are updated in place at the end.
+    """
+    x0, x1, x2, x3, x4 = x[0], x[1], x[2], x[3], x[4]
+    st_ac = aux[sk.AUX_STUCK_AC] > 0.5
+    st_pc = aux[sk.AUX_STUCK_PC] > 0.5
+    head = int(aux[sk.AUX_DELAY_HEAD])
+    n_delay = int(aux[sk.AUX_DELAY_LEN])
+    es = (est_state[0], est_state[1], est_state[2], est_state[3], est_state[4])
+    cst = ck.load_cs(cs)
+    full = rec.shape[1] == R_SIZE
     u_prev = 0.0
+    v_motor = aux[sk.AUX_V_APPLIED]
+    max_v = stats[ST_MAX_ABS_V]
+    n_sat = stats[ST_SATURATED]
+    n_sw = stats[ST_SWITCHES]
+    last_sign = stats[ST_LAST_SIGN]
     for k in range(refs.shape[0]):
-        c_ac = sk.encoder_counts(x[0], noise[k, 0], m_per_count)
-        c_pc = sk.encoder_counts(x[1], noise[k, 1], m_per_count)
-        ref[0] = refs[k]
-        ref[1] = refs[k]
-        for i in range(4):
-            rec[k, R_STATE + i] = x[i]
+        nz0 = 0.0
+        nz1 = 0.0
+        if noise_std > 0.0:
+            nz0 = np.random.normal(0.0, noise_std)
+            nz1 = np.random.normal(0.0, noise_std)
+        c_ac = sk.encoder_counts(x0, nz0, m_per_count)
+        c_pc = sk.encoder_counts(x1, nz1, m_per_count)
+        r = refs[k]
         if ideal:
-            for i in range(4):
-                x_est[i] = x[i]
-            ck.control_law(cs, cp, x_est, ref, out)
+            e0, e1, e2, e3 = x0, x1, x2, x3
         else:
-            ck.stack_step(kind, est_state, est_par, est_mat, float(c_ac), float(c_pc), u_prev, cs, cp, ref, x_est, out)
-        u_prev = out[ck.OUT_VOLTAGE]
-        sk.plant_advance(x, aux, vbuf, phi, gam, par, u_prev, n_sub, work)
-        rec[k, R_COUNTS] = c_ac
-        rec[k, R_COUNTS + 1] = c_pc
-        for i in range(4):
-            rec[k, R_EST + i] = x_est[i]
-        rec[k, R_REF] = refs[k]
-        for i in range(ck.OUT_SIZE):
-            rec[k, R_OUT + i] = out[i]
-        rec[k, R_V_APPLIED] = aux[sk.AUX_V_APPLIED]
+            es = ck.estimate(kind, es, est_par, est_mat, float(c_ac), float(c_pc), u_prev)
+            e0, e1, e2, e3 = es[0], es[1], es[2], es[3]
+        cst, o = ck.law(cst, cp, e0, e1, e2, e3, r, r, 0.0, 0.0)
+        u_prev = o[0]
+        if full:
+            rec[k, R_STATE] = x0
+            rec[k, R_STATE + 1] = x1
+            rec[k, R_STATE + 2] = x2
+            rec[k, R_STATE + 3] = x3
+            rec[k, R_COUNTS] = c_ac
+            rec[k, R_COUNTS + 1] = c_pc
+            rec[k, R_EST] = e0
+            rec[k, R_EST + 1] = e1
+            rec[k, R_EST + 2] = e2
+            rec[k, R_EST + 3] = e3
+            rec[k, R_REF] = r
+            for i in range(ck.OUT_SIZE):
+                rec[k, R_OUT + i] = o[i]
+        elif k % rec_every == 0 and k // rec_every < rec.shape[0]:
+            rec[k // rec_every, 0] = x0
+            rec[k // rec_every, 1] = x1
+        if o[ck.OUT_SATURATED] > 0.5:
+            n_sat += 1.0
+        smc = o[ck.OUT_SMC]
+        if smc != 0.0:
+            sign = 1.0 if smc > 0.0 else -1.0
+            if last_sign != 0.0 and sign != last_sign:
+                n_sw += 1.0
+            last_sign = sign
+        x0, x1, x2, x3, x4, st_ac, st_pc, head, v_motor = sk.advance(
+            x0, x1, x2, x3, x4, st_ac, st_pc, head, vbuf, n_delay, phi, gam, par, u_prev, n_sub
+        )
+        if abs(v_motor) > max_v:
+            max_v = abs(v_motor)
+        if full:
+            rec[k, R_V_APPLIED] = v_motor
+        elif k % rec_every == 0 and k // rec_every < rec.shape[0]:
+            rec[k // rec_every, 2] = v_motor
+    x[0], x[1], x[2], x[3], x[4] = x0, x1, x2, x3, x4
+    aux[sk.AUX_STUCK_AC] = 1.0 if st_ac else 0.0
+    aux[sk.AUX_STUCK_PC] = 1.0 if st_pc else 0.0
+    aux[sk.AUX_DELAY_HEAD] = float(head)
+    aux[sk.AUX_V_APPLIED] = v_motor
+    for i in range(ck.ES_SIZE):
+        est_state[i] = es[i]
+    ck.store_cs(cs, cst)
+    stats[ST_MAX_ABS_V] = max_v
+    stats[ST_SATURATED] = n_sat
+    stats[ST_SWITCHES] = n_sw
+    stats[ST_LAST_SIGN] = last_sign
+
+
+@njit(cache=True, error_model="numpy")
+def run_batch_kernel(X, AUX, VBUF, PHI, GAM, PAR, n_sub, m_per_count, noise_std, ideal,
+                     kind, ES, est_par, est_mat, CS, cp, refs, REC, rec_every, STATS) -> None:  # fmt: skip
+    """:func:`run_kernel` for N plants (row i of every capitalised array is plant i)."""
+    for i in range(X.shape[0]):
+        run_kernel(X[i], AUX[i], VBUF[i], PHI[i], GAM[i], PAR[i], n_sub, m_per_count, noise_std, ideal,
+                   kind, ES[i], est_par, est_mat, CS[i], cp, refs, REC[i], rec_every, STATS[i])  # fmt: skip
 
 
 @dataclass
@@ -158,6 +234,12 @@ def reference_samples(reference: float | Callable[[float], float] | Array, time_
     return arr.copy()
 
 
+def _seed_value(seed: int | None) -> int:
+    if seed is None:
+        return int(np.random.default_rng().integers(0, 2**31 - 1))
+    return int(seed) % (2**32)
+
+
 def simulate(
     stack: ControlStack,
     plant: PlantParams,
@@ -177,17 +259,15 @@ def simulate(
     phi, gam = discretised(plant, settings, h)
     par = kernel_params(settings)
     x, aux, vbuf = initial_arrays(phi.shape[0], settings, x0)
-    rng = np.random.default_rng(seed)
-    if settings.noise_std_m > 0 and not ideal:
-        noise = rng.normal(0.0, settings.noise_std_m, (n_ticks, 2))
-    else:
-        noise = np.zeros((n_ticks, 2))
+    seed_noise(_seed_value(seed))
+    noise_std = 0.0 if ideal else settings.noise_std_m
     stack.reset()
     est, ctl = stack.estimator, stack.controller
     rec = np.zeros((n_ticks, R_SIZE))
+    stats = np.zeros(ST_SIZE)
     run_kernel(
-        x, aux, vbuf, phi, gam, par, n_sub, settings.encoder_m_per_count, noise, bool(ideal),
-        est.kind, est.est_state, est.est_par, est.est_mat, ctl.state, ctl.params, refs, rec,
+        x, aux, vbuf, phi, gam, par, n_sub, settings.encoder_m_per_count, noise_std, bool(ideal),
+        est.kind, est.est_state, est.est_par, est.est_mat, ctl.state, ctl.params, refs, rec, 1, stats,
     )  # fmt: skip
     o = R_OUT
     return SimResult(
