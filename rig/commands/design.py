@@ -155,8 +155,8 @@ def _run_design(args: argparse.Namespace) -> int:
         lines.append(f"  well-posedness: K moves by {100 * design.eps_sensitivity:.2f} % when eps is halved")
     if design.solver_agreement is not None:
         lines.append(f"  agreement with CLARABEL: {100 * design.solver_agreement:.3f} % (relative norm)")
-    if design.u_max is not None and design.input_bound_v is not None:
-        lines.append(f"  input bound: |u(t)| <= {design.input_bound_v:.3g} V from x0 (imposed {design.u_max:g} V)")
+    imposed = f" (imposed u_max = {design.u_max:g} V)" if design.u_max is not None else " (no u_max imposed)"
+    lines.append(f"  guaranteed input peak from x0 at every vertex: |u(t)| <= {design.input_bound_v:.3g} V{imposed}")
     lines.append(f"  solver {design.solver}: {design.status} in {1e3 * design.solve_time_s:.1f} ms")
     cert = design.certificate
     lines.append(

@@ -98,7 +98,10 @@ class DesignResult:
             for the same problem (None when the solver is Clarabel).
         certificate: the numpy check of P over every vertex.
         vertex_values: the uncertain parameters at each vertex.
-        input_bound_v: the guaranteed bound ``max |K x(t)|`` from x0 implied by P, V.
+        input_bound_v: guaranteed peak ``max_t |K x(t)|`` of the motion from x0 at every
+            vertex, V: ``sqrt(lambda_max(K P K^T) * x0^T P^-1 x0)``, from the invariant
+            ellipsoid of P through x0 (Boyd et al. 1994, sec. 7.2.3). With ``u_max`` the
+            LMI forces ``x0^T P^-1 x0 <= 1`` and ``K P K^T <= u_max^2``.
     """
 
     K: Matrix
@@ -120,7 +123,7 @@ class DesignResult:
     certificate: Certificate
     solver_agreement: float | None = None
     vertex_values: tuple[dict[str, float], ...] = field(default_factory=tuple)
-    input_bound_v: float | None = None
+    input_bound_v: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready view (lists and floats only)."""
@@ -387,7 +390,9 @@ def design_lmi(
         )
     K_out = K.ravel() if m == 1 else K
     Sd = np.diag(s)
-    bound = float(np.sqrt(np.max(np.linalg.eigvalsh((K * s[None, :]) @ P_s @ (K * s[None, :]).T))))
+    K_s = K * s[None, :]
+    ellipsoid_level = float(x0_s @ np.linalg.solve(P_s, x0_s))
+    bound = float(np.sqrt(np.max(np.linalg.eigvalsh(K_s @ P_s @ K_s.T)) * ellipsoid_level))
     return DesignResult(
         K=np.asarray(K_out, dtype=float),
         P=Sd @ P_s @ Sd,
@@ -408,5 +413,5 @@ def design_lmi(
         certificate=cert,
         solver_agreement=agreement,
         vertex_values=tuple(values),
-        input_bound_v=bound if u_max is not None else None,
+        input_bound_v=bound,
     )
