@@ -29,4 +29,5 @@ class StateFeedback(KernelController):
         params[ck.CP_K : ck.CP_K + 4] = self.K
         params[ck.CP_U_MAX] = self.u_max
         params[ck.CP_BOUNDARY] = 1.0
+        params[ck.CP_INV_BOUNDARY] = 1.0
         super().__init__(params)

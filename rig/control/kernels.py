@@ -53,7 +53,8 @@ CP_U_MAX = 14
 CP_SMC_ON = 15
 CP_BAND = 16
 CP_BAND_EXIT = 17
-CP_SIZE = 18
+CP_INV_BOUNDARY = 18  # 1 / v
+CP_SIZE = 19
 
 # controller state
 CS_E0 = 0  # 4 entries
@@ -156,7 +157,7 @@ def law(cs, cp, x0, x1, x2, x3, r0, r1, r2, r3):
         s2 += e2
         s3 += e3
         if active:
-            sat = omega / cp[CP_BOUNDARY]
+            sat = omega * cp[CP_INV_BOUNDARY]
             if sat > 1.0:
                 sat = 1.0
             elif sat < -1.0:

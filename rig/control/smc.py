@@ -79,6 +79,7 @@ class SlidingModeController(KernelController):
         params[ck.CP_XI_PHI : ck.CP_XI_PHI + 4] = self.Xi @ Acl_d * period_s
         params[ck.CP_Q] = self.q
         params[ck.CP_BOUNDARY] = self.boundary_layer
+        params[ck.CP_INV_BOUNDARY] = 1.0 / self.boundary_layer
         params[ck.CP_U_MAX] = self.u_max
         params[ck.CP_SMC_ON] = 1.0
         params[ck.CP_BAND] = band

@@ -56,49 +56,49 @@ _JIT = {"cache": True, "error_model": "numpy", "inline": "always"}
 
 
 @njit(**_JIT)
-def _friction(v_trial, g, stuck, f_coulomb, f_break):
-    """Friction force over one sub-step and whether the cart ends at rest (implicit stick-slip)."""
+def _friction(v_trial, inv_g, stuck, f_coulomb, f_break):
+    """Friction force over one sub-step and whether the cart ends at rest (implicit stick-slip).
+
+    ``inv_g`` is 1 / (velocity change per newton over the sub-step), N s/m.
+    """
     bound = f_break if stuck else f_coulomb
     if bound <= 0.0:
         return 0.0, False
-    if abs(v_trial) <= g * bound:
-        return -v_trial / g, True
+    f_stop = -v_trial * inv_g
+    if abs(f_stop) <= bound:
+        return f_stop, True
     if v_trial > 0.0:
         return -f_coulomb, False
     return f_coulomb, False
 
 
 @njit(**_JIT)
-def _row(phi, gam, r, x0, x1, x2, x3, x4, u0, u1, u2):
-    return (
-        phi[r, 0] * x0
-        + phi[r, 1] * x1
-        + phi[r, 2] * x2
-        + phi[r, 3] * x3
-        + phi[r, 4] * x4
-        + gam[r, 0] * u0
-        + gam[r, 1] * u1
-        + gam[r, 2] * u2
-    )
+def _drive(gam, r, v_motor, d_ac, d_pc):
+    return gam[r, 0] * v_motor + gam[r, 1] * d_ac + gam[r, 2] * d_pc
 
 
 @njit(**_JIT)
-def substep(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, v_motor):
-    """One sub-step with ``v_motor`` (V) at the motor terminals, on scalars (kept in registers by callers).
+def _row(phi, r, x0, x1, x2, x3, x4, b):
+    return phi[r, 0] * x0 + phi[r, 1] * x1 + phi[r, 2] * x2 + phi[r, 3] * x3 + phi[r, 4] * x4 + b
 
-    Returns the new ``(x0, x1, x2, x3, x4, stuck_ac, stuck_pc)``; state
-    ``[x_ac, x_pc, v_ac, v_pc, i]``, the current stays 0 without motor electrics.
+
+@njit(**_JIT)
+def substep(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, b0, b1, b2, b3, b4, inv_g_ac, inv_g_pc):
+    """One sub-step on scalars (kept in registers by callers).
+
+    ``b0..b4`` is the drive ``Gam [V, d_ac, d_pc]`` over the sub-step (voltage at the
+    motor terminals and disturbance forces); ``inv_g_*`` are ``1 / gam[2, 1]`` and
+    ``1 / gam[3, 2]``. Returns the new ``(x0, x1, x2, x3, x4, stuck_ac, stuck_pc)``;
+    state ``[x_ac, x_pc, v_ac, v_pc, i]``, the current stays 0 without motor electrics.
     """
-    d_ac = par[PAR_DIST_AC]
-    d_pc = par[PAR_DIST_PC]
     # the sub-step without friction, then the friction that the stick-slip rule picks (enters through gam[:, 1:])
-    w0 = _row(phi, gam, 0, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
-    w1 = _row(phi, gam, 1, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
-    w2 = _row(phi, gam, 2, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
-    w3 = _row(phi, gam, 3, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
-    w4 = _row(phi, gam, 4, x0, x1, x2, x3, x4, v_motor, d_ac, d_pc)
-    f_ac, stick_ac = _friction(w2, gam[2, 1], stuck_ac, par[PAR_FC_AC], par[PAR_FS_AC])
-    f_pc, stick_pc = _friction(w3, gam[3, 2], stuck_pc, par[PAR_FC_PC], par[PAR_FS_PC])
+    w0 = _row(phi, 0, x0, x1, x2, x3, x4, b0)
+    w1 = _row(phi, 1, x0, x1, x2, x3, x4, b1)
+    w2 = _row(phi, 2, x0, x1, x2, x3, x4, b2)
+    w3 = _row(phi, 3, x0, x1, x2, x3, x4, b3)
+    w4 = _row(phi, 4, x0, x1, x2, x3, x4, b4)
+    f_ac, stick_ac = _friction(w2, inv_g_ac, stuck_ac, par[PAR_FC_AC], par[PAR_FS_AC])
+    f_pc, stick_pc = _friction(w3, inv_g_pc, stuck_pc, par[PAR_FC_PC], par[PAR_FS_PC])
     n0 = w0 + gam[0, 1] * f_ac + gam[0, 2] * f_pc
     n1 = w1 + gam[1, 1] * f_ac + gam[1, 2] * f_pc
     n2 = w2 + gam[2, 1] * f_ac + gam[2, 2] * f_pc
@@ -148,12 +148,28 @@ def advance(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, head, vbuf, n_delay, phi, ga
     """
     v = saturate(v_cmd, par[PAR_V_LIMIT])
     v_motor = v
+    d_ac = par[PAR_DIST_AC]
+    d_pc = par[PAR_DIST_PC]
+    inv_g_ac = 1.0 / gam[2, 1]
+    inv_g_pc = 1.0 / gam[3, 2]
+    b0 = _drive(gam, 0, v, d_ac, d_pc)
+    b1 = _drive(gam, 1, v, d_ac, d_pc)
+    b2 = _drive(gam, 2, v, d_ac, d_pc)
+    b3 = _drive(gam, 3, v, d_ac, d_pc)
+    b4 = _drive(gam, 4, v, d_ac, d_pc)
     for _ in range(n_sub):
         if n_delay > 0:
             v_motor = vbuf[head]
             vbuf[head] = v
             head = (head + 1) % n_delay
-        x0, x1, x2, x3, x4, stuck_ac, stuck_pc = substep(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, v_motor)
+            b0 = _drive(gam, 0, v_motor, d_ac, d_pc)
+            b1 = _drive(gam, 1, v_motor, d_ac, d_pc)
+            b2 = _drive(gam, 2, v_motor, d_ac, d_pc)
+            b3 = _drive(gam, 3, v_motor, d_ac, d_pc)
+            b4 = _drive(gam, 4, v_motor, d_ac, d_pc)
+        x0, x1, x2, x3, x4, stuck_ac, stuck_pc = substep(
+            x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, b0, b1, b2, b3, b4, inv_g_ac, inv_g_pc
+        )
     return x0, x1, x2, x3, x4, stuck_ac, stuck_pc, head, v_motor
 
 
@@ -181,4 +197,4 @@ def batch_advance(X, AUX, VBUF, PHI, GAM, PAR, V, n_sub) -> None:
 @njit(**_JIT)
 def encoder_counts(position_m, noise_m, m_per_count):
     """What an incremental encoder reads at ``position_m`` (+ noise): the count cell it is in."""
-    return int(np.floor((position_m + noise_m) / m_per_count + 1e-9))
+    return int(np.floor((position_m + noise_m) * (1.0 / m_per_count) + 1e-9))

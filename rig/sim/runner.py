@@ -69,6 +69,9 @@ def run_kernel(x, aux, vbuf, phi, gam, par, n_sub, m_per_count, noise_std, ideal
     es = (est_state[0], est_state[1], est_state[2], est_state[3], est_state[4])
     cst = ck.load_cs(cs)
     full = rec.shape[1] == R_SIZE
+    n_rec = rec.shape[0]
+    row = 0  # next compact-record row
+    countdown = 0  # ticks until the next compact-record row
     u_prev = 0.0
     v_motor = aux[sk.AUX_V_APPLIED]
     max_v = stats[ST_MAX_ABS_V]
@@ -105,9 +108,14 @@ def run_kernel(x, aux, vbuf, phi, gam, par, n_sub, m_per_count, noise_std, ideal
             rec[k, R_REF] = r
             for i in range(ck.OUT_SIZE):
                 rec[k, R_OUT + i] = o[i]
-        elif k % rec_every == 0 and k // rec_every < rec.shape[0]:
-            rec[k // rec_every, 0] = x0
-            rec[k // rec_every, 1] = x1
+        keep = False
+        if not full:
+            if countdown == 0 and row < n_rec:
+                keep = True
+                rec[row, 0] = x0
+                rec[row, 1] = x1
+                countdown = rec_every
+            countdown -= 1
         if o[ck.OUT_SATURATED] > 0.5:
             n_sat += 1.0
         smc = o[ck.OUT_SMC]
@@ -123,8 +131,9 @@ def run_kernel(x, aux, vbuf, phi, gam, par, n_sub, m_per_count, noise_std, ideal
             max_v = abs(v_motor)
         if full:
             rec[k, R_V_APPLIED] = v_motor
-        elif k % rec_every == 0 and k // rec_every < rec.shape[0]:
-            rec[k // rec_every, 2] = v_motor
+        elif keep:
+            rec[row, 2] = v_motor
+            row += 1
     x[0], x[1], x[2], x[3], x[4] = x0, x1, x2, x3, x4
     aux[sk.AUX_STUCK_AC] = 1.0 if st_ac else 0.0
     aux[sk.AUX_STUCK_PC] = 1.0 if st_pc else 0.0

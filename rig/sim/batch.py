@@ -1,0 +1,210 @@
+"""N simulated plants with different parameters, advanced at once (robustness campaigns).
+
+:class:`BatchPlant` is the open-loop batch form of :class:`rig.sim.plant.Plant`
+(numpy arrays of N rows, one numba call per :meth:`BatchPlant.advance`);
+:func:`simulate_batch` runs one controller design against all N plants in
+closed loop. Both use the same kernels as the single plant
+(:mod:`rig.sim.kernels`, :mod:`rig.control.kernels`).
+
+All plants of a batch share the motor-electrics switch and the input delay
+(they fix the state and delay-line sizes); friction levels, noise, disturbance,
+saturation and every :class:`rig.params.PlantParams` entry may differ.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rig.control.stack import ControlStack
+from rig.errors import RigInputError
+from rig.params import PlantParams
+from rig.sim import kernels as sk
+from rig.sim.plant import SimSettings, delay_substeps, discretised, initial_arrays, kernel_params
+from rig.sim.runner import C_SIZE, ST_MAX_ABS_V, ST_SATURATED, ST_SIZE, ST_SWITCHES, run_batch_kernel, seed_noise
+
+Array = NDArray[np.float64]
+
+
+def _settings_list(settings: SimSettings | Sequence[SimSettings], n: int) -> list[SimSettings]:
+    if isinstance(settings, SimSettings):
+        return [settings] * n
+    out = list(settings)
+    if len(out) != n:
+        raise RigInputError(f"batch needs one SimSettings per plant ({n}), got {len(out)}")
+    return out
+
+
+class BatchPlant:
+    """N plants advanced together; row ``i`` of every array is plant ``i``. SI units throughout.
+
+    Args:
+        plants: the parameters of each plant.
+        settings: one :class:`SimSettings` for all, or one per plant.
+        seed: seed of the measurement noise of :meth:`counts`.
+    """
+
+    def __init__(
+        self,
+        plants: Sequence[PlantParams],
+        settings: SimSettings | Sequence[SimSettings] | None = None,
+        seed: int | None = 0,
+    ) -> None:
+        self.plants = list(plants)
+        if not self.plants:
+            raise RigInputError("a batch needs at least one plant")
+        n = len(self.plants)
+        self.settings = _settings_list(settings or SimSettings(), n)
+        first = self.settings[0]
+        for s in self.settings:
+            if s.motor_electrics != first.motor_electrics or s.step_s != first.step_s:
+                raise RigInputError("all plants of a batch must share motor_electrics and step_s")
+            if delay_substeps(s) != delay_substeps(first):
+                raise RigInputError("all plants of a batch must share the input delay")
+        self.step_s = first.step_s
+        self._phi_gam: dict[float, tuple[Array, Array]] = {}
+        self.par = np.stack([kernel_params(s) for s in self.settings])
+        self.m_per_count = np.array([s.encoder_m_per_count for s in self.settings])
+        self.noise_std_m = np.array([s.noise_std_m for s in self.settings])
+        self._seed = seed
+        self.reset()
+
+    @property
+    def n(self) -> int:
+        """Number of plants."""
+        return len(self.plants)
+
+    def discretisation(self, h: float) -> tuple[Array, Array]:
+        """The stacked ``(PHI (N,5,5), GAM (N,5,3))`` of every plant for sub-step ``h`` (s), cached."""
+        if h not in self._phi_gam:
+            pairs = [discretised(p, s, h) for p, s in zip(self.plants, self.settings, strict=True)]
+            self._phi_gam[h] = (np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs]))
+        return self._phi_gam[h]
+
+    def reset(self, x0: Array | None = None) -> None:
+        """Back to t = 0; ``x0`` (N, 4) or (4,) initial states (default: all at rest at 0)."""
+        rows = []
+        for i, s in enumerate(self.settings):
+            start = None if x0 is None else np.asarray(x0, dtype=float).reshape(-1, 4)[min(i, len(x0) - 1)]
+            rows.append(initial_arrays(5, s, start))
+        self.x = np.stack([r[0] for r in rows])
+        self.aux = np.stack([r[1] for r in rows])
+        self.vbuf = np.stack([r[2] for r in rows])
+        self._rng = np.random.default_rng(self._seed)
+        self._time_s = 0.0
+
+    def advance(self, voltages: float | Array, duration_s: float) -> None:
+        """Hold the commanded voltages (V; one per plant, or one for all) for ``duration_s`` s."""
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise RigInputError(f"duration_s must be > 0, got {duration_s}")
+        v = np.broadcast_to(np.asarray(voltages, dtype=float), (self.n,)).copy()
+        if not np.all(np.isfinite(v)):
+            raise RigInputError("voltages must be finite")
+        n_sub = max(1, math.ceil(duration_s / self.step_s - 1e-9))
+        PHI, GAM = self.discretisation(duration_s / n_sub)
+        sk.batch_advance(self.x, self.aux, self.vbuf, PHI, GAM, self.par, v, n_sub)
+        self._time_s += duration_s
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since :meth:`reset`, s."""
+        return self._time_s
+
+    @property
+    def true_states(self) -> Array:
+        """True states (N, 4), a copy."""
+        return self.x[:, :4].copy()
+
+    @property
+    def applied_voltages(self) -> Array:
+        """Voltage at each motor now (N,), V."""
+        return self.aux[:, sk.AUX_V_APPLIED].copy()
+
+    def counts(self) -> NDArray[np.int64]:
+        """Encoder counts (N, 2) now: quantised, plus each plant's noise."""
+        noise = self._rng.normal(0.0, 1.0, (self.n, 2)) * self.noise_std_m[:, None]
+        return np.floor((self.x[:, :2] + noise) / self.m_per_count[:, None] + 1e-9).astype(np.int64)
+
+
+@dataclass
+class BatchResult:
+    """A closed-loop batch run. ``position`` (N, M, 2) m and ``voltage`` (N, M) V every ``record_every`` ticks."""
+
+    time_s: Array
+    position: Array
+    voltage: Array
+    final_state: Array
+    max_abs_voltage: Array
+    saturated_fraction: Array
+    smc_switches_per_s: Array
+    duration_s: float
+
+    def final_error_m(self, reference_m: float) -> Array:
+        """Final position errors (N, 2), m."""
+        return self.final_state[:, :2] - reference_m
+
+    def metrics(self, i: int, reference_m: float) -> dict[str, Any]:
+        """:func:`rig.metrics.step_metrics` of plant ``i`` on the recorded (decimated) samples."""
+        from rig.metrics import step_metrics
+
+        m = step_metrics(self.time_s, self.position[i], reference_m, self.voltage[i])
+        m["max_abs_voltage"] = float(self.max_abs_voltage[i])
+        m["saturated_fraction"] = float(self.saturated_fraction[i])
+        m["smc_switches_per_s"] = float(self.smc_switches_per_s[i])
+        return m
+
+
+def simulate_batch(
+    stack: ControlStack,
+    batch: BatchPlant,
+    reference_m: float,
+    duration_s: float,
+    seed: int | None = 0,
+    ideal: bool = False,
+    record_every: int = 10,
+) -> BatchResult:
+    """Run ``stack``'s design against every plant of ``batch`` (each with its own estimator and surface)."""
+    if record_every < 1:
+        raise RigInputError(f"record_every must be >= 1, got {record_every}")
+    if len(set(batch.m_per_count.tolist())) != 1 or len(set(batch.noise_std_m.tolist())) != 1:
+        raise RigInputError("simulate_batch needs one encoder resolution and one noise level for all plants")
+    T = stack.period_s
+    n_ticks = round(duration_s / T)
+    n_sub = max(1, math.ceil(T / batch.step_s - 1e-9))
+    PHI, GAM = batch.discretisation(T / n_sub)
+    batch.reset()
+    refs = np.full(n_ticks, float(reference_m))
+    n = batch.n
+    stack.reset()
+    est, ctl = stack.estimator, stack.controller
+    ES = np.tile(est.est_state, (n, 1))
+    CS = np.tile(ctl.state, (n, 1))
+    n_rec = -(-n_ticks // record_every)
+    REC = np.zeros((n, n_rec, C_SIZE))
+    STATS = np.zeros((n, ST_SIZE))
+    seed_noise(0 if seed is None else int(seed) % (2**32))
+    noise = 0.0 if ideal else float(batch.noise_std_m[0])
+    run_batch_kernel(
+        batch.x, batch.aux, batch.vbuf, PHI, GAM, batch.par, n_sub, float(batch.m_per_count[0]), noise, bool(ideal),
+        est.kind, ES, est.est_par, est.est_mat, CS, ctl.params, refs, REC, record_every, STATS,
+    )  # fmt: skip
+    batch._time_s = n_ticks * T
+    duration = n_ticks * T
+    return BatchResult(
+        time_s=np.arange(n_rec) * record_every * T,
+        position=REC[:, :, :2].copy(),
+        voltage=REC[:, :, 2].copy(),
+        final_state=batch.x[:, :4].copy(),
+        max_abs_voltage=STATS[:, ST_MAX_ABS_V].copy(),
+        saturated_fraction=STATS[:, ST_SATURATED] / max(n_ticks, 1),
+        smc_switches_per_s=STATS[:, ST_SWITCHES] / duration if duration > 0 else np.zeros(n),
+        duration_s=duration,
+    )
+
+
+__all__ = ["BatchPlant", "BatchResult", "simulate_batch"]
