@@ -57,7 +57,7 @@ MAX_P_CONDITION: float = 1e9
 
 SOLVERS: tuple[str, ...] = ("CLARABEL", "SCS")
 #: Settings per solver. SCS (first-order) with its defaults stops at
-#: "optimal_inaccurate" with gains up to 80 % off; a small scale and tight
+#: "optimal_inaccurate" with gains 10-110 % off; a small scale and tight
 #: tolerances make it agree with Clarabel (measured: 0.01 % on Tables 1-2).
 SOLVER_OPTIONS: dict[str, dict[str, float]] = {
     "CLARABEL": {},
