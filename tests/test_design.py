@@ -179,3 +179,21 @@ def test_resolve_gain_names_numbers_and_cache() -> None:
 def test_resolve_gain_rejects_bad_specs(spec: object) -> None:
     with pytest.raises(RigInputError):
         resolve_gain(spec, Config())  # type: ignore[arg-type]
+
+
+def test_amplified_gain_that_breaks_the_input_bound_is_refused() -> None:
+    with pytest.raises(DesignNotCertifiedError, match="u_max"):
+        design_lmi(Config(), form="amplified", u_max=6.0, check_sensitivity=False)
+
+
+def test_concurrent_designs_share_the_cached_problem_safely(paper_design: lmi.DesignResult) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    configs = [Config(), Config().with_uncertainty("K_s", 135.0, 300.0)] * 4
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        results = list(pool.map(lambda c: design_lmi(c, check_sensitivity=False), configs))
+    narrow = design_lmi(configs[1], check_sensitivity=False)
+    for cfg, r in zip(configs, results, strict=True):
+        expected = paper_design.K if cfg.uncertainty["K_s"].hi == 450.0 else narrow.K
+        assert _rel(r.K, expected) < 1e-4  # solver tolerance; mixed-up parameters would be far off
+    assert _rel(narrow.K, paper_design.K) > 1e-3  # the two problems really differ

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -28,6 +29,7 @@ GAIN_NAMES: tuple[str, ...] = ("lmi", "lqr", "paper")
 N_GAIN: int = 4
 
 _LMI_CACHE: dict[str, DesignResult] = {}
+_LMI_CACHE_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -65,9 +67,10 @@ class GainChoice:
 def cached_lmi_design(config: Config) -> DesignResult:
     """The default LMI design (``design_lmi(config)``), computed once per config in this process."""
     key = json.dumps(config.to_dict(), sort_keys=True)
-    if key not in _LMI_CACHE:
-        _LMI_CACHE[key] = design_lmi(config)
-    return _LMI_CACHE[key]
+    with _LMI_CACHE_LOCK:
+        if key not in _LMI_CACHE:
+            _LMI_CACHE[key] = design_lmi(config)
+        return _LMI_CACHE[key]
 
 
 def parse_gain(values: str | Sequence[float] | Sequence[str]) -> Matrix:

@@ -29,6 +29,7 @@ either of these; :mod:`rig.design.analysis` computes the real margins.
 
 from __future__ import annotations
 
+import threading
 import time
 import warnings
 from collections.abc import Sequence
@@ -170,6 +171,7 @@ class AlqrProblem:
         import cvxpy as cp
 
         self.n, self.m, self.n_vertices = n, m, n_vertices
+        self._lock = threading.Lock()  # the Parameters are shared state: one solve at a time
         self.A = [cp.Parameter((n, n)) for _ in range(n_vertices)]
         self.B_beta = [cp.Parameter((n, m)) for _ in range(n_vertices)]
         self.W = cp.Parameter((n, n), symmetric=True)
@@ -211,6 +213,24 @@ class AlqrProblem:
         solver: str,
     ) -> _Solved:
         """Set the parameters and solve; returns the scaled gain, P, cost, status and wall time."""
+        with self._lock:
+            return self._solve_locked(
+                vertices_scaled, W=W, Q=Q, R=R, beta=beta, alpha=alpha, x0=x0, u_max=u_max, solver=solver
+            )
+
+    def _solve_locked(
+        self,
+        vertices_scaled: Sequence[tuple[Matrix, Matrix]],
+        *,
+        W: Matrix,
+        Q: Matrix,
+        R: Matrix,
+        beta: float,
+        alpha: float | None,
+        x0: Matrix | None,
+        u_max: float | None,
+        solver: str,
+    ) -> _Solved:
         import cvxpy as cp
 
         for (A, B), pA, pB in zip(vertices_scaled, self.A, self.B_beta, strict=True):
@@ -245,14 +265,16 @@ class AlqrProblem:
 
 
 _PROBLEMS: dict[tuple[int, int, int, bool, bool], AlqrProblem] = {}
+_PROBLEMS_LOCK = threading.Lock()
 
 
 def alqr_problem(n: int, m: int, n_vertices: int, *, with_alpha: bool, with_umax: bool) -> AlqrProblem:
     """The (cached) parametrised problem for this shape."""
     key = (n, m, n_vertices, with_alpha, with_umax)
-    if key not in _PROBLEMS:
-        _PROBLEMS[key] = AlqrProblem(n, m, n_vertices, with_alpha=with_alpha, with_umax=with_umax)
-    return _PROBLEMS[key]
+    with _PROBLEMS_LOCK:
+        if key not in _PROBLEMS:
+            _PROBLEMS[key] = AlqrProblem(n, m, n_vertices, with_alpha=with_alpha, with_umax=with_umax)
+        return _PROBLEMS[key]
 
 
 def _relative_change(K: Matrix, K_ref: Matrix) -> float:
@@ -393,6 +415,11 @@ def design_lmi(
     K_s = K * s[None, :]
     ellipsoid_level = float(x0_s @ np.linalg.solve(P_s, x0_s))
     bound = float(np.sqrt(np.max(np.linalg.eigvalsh(K_s @ P_s @ K_s.T)) * ellipsoid_level))
+    if u_max is not None and bound > u_max * (1 + 1e-6):
+        raise DesignNotCertifiedError(
+            f"the {form} gain does not keep |u| <= u_max = {u_max:g} V: its guaranteed input peak from x0 is "
+            f"{bound:.3g} V (the input-constraint LMI bounds the robust gain); use form 'robust'"
+        )
     return DesignResult(
         K=np.asarray(K_out, dtype=float),
         P=Sd @ P_s @ Sd,
