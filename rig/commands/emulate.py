@@ -40,6 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--ks", type=float, default=None, metavar="N_PER_M", help="spring constant of the plant, N/m")
     p.add_argument("--friction", choices=("on", "off"), default="on", help="Coulomb friction/stiction (default on)")
     p.add_argument("--ideal", action="store_true", help="linear plant: no friction, noise, saturation, delay")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="hold each tick until the previous sample is answered (deterministic, not real time; for comparisons)",
+    )
     p.set_defaults(func=run_emulate)
 
 
@@ -70,6 +75,7 @@ def run_emulate(args: argparse.Namespace) -> int:
         faults=faults,
         seed=args.seed,
         log=_log,
+        lockstep=args.lockstep,
     )
     sys.stdout.write(emulator.device_path + "\n")
     sys.stdout.flush()

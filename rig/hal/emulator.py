@@ -3,8 +3,12 @@
 :class:`DaqEmulator` opens a pty (``os.openpty``); the host opens the slave path
 (e.g. ``/dev/pts/7``) with pyserial as if it were the real DAQ. The emulator's
 plant is the simulator's :class:`rig.sim.plant.Plant`; its device clock ticks at
-the configured rate on absolute deadlines (skipping, never bursting, after an
-overrun). It implements the device watchdog (0 V, latched until re-armed) and
+the configured rate on absolute deadlines. When the emulator process itself is
+stalled by its OS for a period or more, it re-anchors its clock (neither
+bursting nor skipping; counted as ``overruns``, ``overrun_ms``), so that the
+emulated device, like a real microcontroller, is not affected by its host's
+stalls; an injected ``--stall-at`` stall does skip the missed ticks.
+It implements the device watchdog (0 V, latched until re-armed) and
 fault injection on the link (drop, corrupt, delay, stall, disconnect; section 8
 of the protocol spec). All waiting is done in ``select`` on the pty master, so
 the emulator does not spin.
@@ -99,6 +103,8 @@ class EmulatorCounters:
 
     ticks: int = 0
     ticks_skipped: int = 0
+    overruns: int = 0
+    overrun_ms: int = 0
     samples_sent: int = 0
     frames_rx: int = 0
     crc_errors_rx: int = 0
@@ -195,6 +201,10 @@ class DaqEmulator:
         faults: link faults to inject.
         seed: seed of the plant (as for the simulator) and of the fault injection.
         log: where human-readable events go (one line each).
+        lockstep: while armed, hold each tick until the answer to the previous sample has
+            arrived (at most the watchdog time; the clock is then re-anchored). Not real time:
+            a deterministic mode, so that a run over the link reproduces the simulator exactly
+            even on a machine that stalls processes.
     """
 
     def __init__(
@@ -207,11 +217,13 @@ class DaqEmulator:
         faults: FaultInjection | None = None,
         seed: int | None = 0,
         log: Callable[[str], None] | None = None,
+        lockstep: bool = False,
     ) -> None:
         _check_rate(rate_hz)
         _check_watchdog(watchdog_ms)
         self.settings = settings or SimSettings()
         self.faults = faults or FaultInjection()
+        self.lockstep = bool(lockstep)
         self._plant = Plant(plant, self.settings, seed)
         _warm_up(plant, self.settings)
         self._log = log or (lambda _msg: None)
@@ -238,6 +250,7 @@ class DaqEmulator:
         self._rtt: list[float] = []
         self._max_abs_v = 0.0
         self._stall_done = False
+        self._skip_after_stall = False
         self._idle()
 
     # ---- state ------------------------------------------------------------------------------------
@@ -281,7 +294,7 @@ class DaqEmulator:
             now = time.monotonic()
             if max_duration_s is not None and now - started >= max_duration_s:
                 break
-            if self._streaming and now >= self._next_tick:
+            if self._streaming and now >= self._next_tick and not self._holding_for_answer(now):
                 self._tick(now)
                 now = time.monotonic()
             self._flush_delayed(now)
@@ -303,6 +316,15 @@ class DaqEmulator:
             elif wait > 0:
                 time.sleep(wait)
         return self.summary()
+
+    def _holding_for_answer(self, now: float) -> bool:
+        """Lockstep mode: hold tick k+1 until the answer to sample k is in (at most the watchdog time)."""
+        if not (self.lockstep and self._armed and self._connected) or self._k < self._armed_since:
+            return False
+        pending = self._pending
+        if pending is not None and pending.answers == self._k:
+            return False
+        return now - self._next_tick < self._watchdog_ms / 1000.0
 
     def summary(self) -> EmulatorSummary:
         """The counters, watchdog trips and round-trip times so far."""
@@ -333,10 +355,20 @@ class DaqEmulator:
     def _tick(self, now: float) -> None:
         T = self.period_s
         k_new = self._k + 1
-        due = math.floor((now - self._t0) / T + 1e-9)
-        if due > k_new:
-            self.counters.ticks_skipped += due - k_new
-            k_new = due
+        late_s = now - (self._t0 + k_new * T)
+        if self._skip_after_stall:
+            # An injected firmware stall: ticks resume at the next deadline, the missed ones skipped.
+            self._skip_after_stall = False
+            due = math.floor((now - self._t0) / T + 1e-9)
+            if due > k_new:
+                self.counters.ticks_skipped += due - k_new
+                k_new = due
+        elif late_s >= T:
+            # This process was not running (its OS stalled it): re-anchor the device clock instead of
+            # skipping, so that the emulated device does not see its host's stalls (counted).
+            self.counters.overruns += 1
+            self.counters.overrun_ms += round(late_s * 1000.0)
+            self._t0 = now - k_new * T
         if self._k >= 0:
             self._plant.advance(self._applied_v, (k_new - self._k) * T)
         prev_k, self._k = self._k, k_new
@@ -374,6 +406,7 @@ class DaqEmulator:
             end = time.monotonic() + faults.stall_ms / 1000.0
             while (left := end - time.monotonic()) > 0:
                 time.sleep(left)
+            self._skip_after_stall = True
 
     def _latch(self, k: int, prev_k: int, t_k: float) -> SampleFlags:
         """Step 1 of a tick: arm/disarm requests, then the newest answer becomes the output."""

@@ -6,7 +6,10 @@ it with a COMMAND. Everything is done in the calling thread (no reader
 thread): ``read`` waits in ``select`` on the port and decodes what arrived.
 
 Faults (latched until :meth:`SerialBackend.reset` or the next
-:meth:`SerialBackend.open`): the host watchdog (no valid sample for 10 periods),
+:meth:`SerialBackend.open`): the host watchdog (no valid sample for 10 periods;
+time during which the host process itself was not running, because it overslept
+its wait by more than a period or came back to ``read`` after more than the
+watchdog, is not charged to the device: counted as ``host_stalls``),
 a disconnect (a read or write error on the port), and a device watchdog trip
 reported by the DAQ. Reconnect: after a disconnect, ``open()`` (or ``reset()``,
 which calls it when the link is gone) opens the port again and redoes the
@@ -41,6 +44,8 @@ from rig.hal.base import (
 
 #: Host watchdog: this many periods without a valid sample is a fault.
 HOST_WATCHDOG_PERIODS: int = 10
+#: After the host itself was away for longer than the watchdog, the device gets this many periods more.
+HOST_GRACE_PERIODS: int = 2
 #: How long open() waits for the DAQ to answer HELLO (and then CONFIGURE), s.
 HANDSHAKE_TIMEOUT_S: float = 0.5
 #: Interval between repeated HELLO / CONFIGURE / ARM requests during a handshake, s.
@@ -120,6 +125,8 @@ class SerialBackend:
         self._queue: deque[Sample] = deque()
         self._last_seq: int | None = None
         self._last_sample_t = time.monotonic()
+        self._last_read_return = math.inf
+        self._host_stalls = 0
         self._tx_seq = 0
 
     # ---- properties ---------------------------------------------------------------------------------
@@ -216,8 +223,12 @@ class SerialBackend:
         self._raise_if_faulted()
         if self._ser is None:
             raise BackendError(f"serial DAQ on {self.port} is not open")
-        deadline = time.monotonic() + timeout_s
+        entry = time.monotonic()
+        deadline = entry + timeout_s
         watchdog_s = self.host_watchdog_periods * self.period_s
+        if entry - self._last_read_return > watchdog_s:
+            # The host was away for longer than the watchdog (stalled, or slow): not the device's fault.
+            self._last_sample_t = max(self._last_sample_t, entry - watchdog_s + HOST_GRACE_PERIODS * self.period_s)
         while not self._queue:
             now = time.monotonic()
             expiry = self._last_sample_t + watchdog_s
@@ -231,11 +242,18 @@ class SerialBackend:
                 )
             if now >= deadline:
                 raise BackendTimeout(f"no sample from the DAQ on {self.port} within {timeout_s * 1000:.1f} ms")
-            self._pump(min(deadline, expiry) - now)
+            wait = min(deadline, expiry) - now
+            self._pump(wait)
+            overslept = time.monotonic() - now - wait
+            if overslept > self.period_s:
+                # The host itself was not running (descheduled): credit that time to the device.
+                self._last_sample_t += overslept
+                self._host_stalls += 1
         self._raise_if_faulted()
         while len(self._queue) > 1:
             self._queue.popleft()
             self._skipped += 1
+        self._last_read_return = time.monotonic()
         return self._queue.popleft()
 
     def write(self, command: Command) -> None:
@@ -290,6 +308,7 @@ class SerialBackend:
             "buffer_overflows": self._decoder.overflows,
             "samples_skipped": self._skipped,
             "device_faults": self._device_faults,
+            "host_stalls": self._host_stalls,
         }
         return LinkCounters(
             c.frames_rx,

@@ -5,9 +5,11 @@ Two modes:
 - **stepped** (``paced=False``): :meth:`SimBackend.read` produces the next sample at
   once, as fast as the caller goes (tests, ``rig simulate``);
 - **paced** (``paced=True``): sample ``k`` is not returned before wall time
-  ``t0 + k T`` (absolute deadlines, sleep then spin; ``t0`` = the first read), and a
-  caller more than a period late gets the current tick, the missed ones skipped
-  (a sequence gap), as a device would (the dashboard).
+  ``t0 + k T`` (absolute deadlines, sleep then spin; ``t0`` = the first read), for
+  the dashboard. Simulated time is always ``k T``: a caller more than a period
+  late gets the next sample at once and the schedule is re-anchored there (no
+  burst to catch up, and no tick skipped, so the trajectory does not depend on
+  host timing; the caller counts its own missed deadlines).
 
 Timing is the DAQ's (``docs/protocol.md`` section 1): at tick ``k`` the answer
 to sample ``k-1`` becomes the output for ``[t_k, t_{k+1})``, then the encoders
@@ -81,7 +83,7 @@ class SimBackend:
             protocol_version=0,
             name=f"simulator ({'paced' if self.paced else 'stepped'})",
         )
-        self._ticks_skipped = 0
+        self._late_reads = 0
         self._reset_session()
 
     def _reset_session(self) -> None:
@@ -167,10 +169,10 @@ class SimBackend:
         if self._t0 is None:
             self._t0 = now - k * self.period_s
         deadline = self._t0 + k * self.period_s
-        late_ticks = math.floor((now - deadline) / self.period_s)
-        if late_ticks >= 1:
-            self._ticks_skipped += late_ticks
-            return k + late_ticks
+        if now - deadline >= self.period_s:
+            self._late_reads += 1
+            self._t0 = now - k * self.period_s
+            return k
         if deadline - now > SPIN_S:
             time.sleep(deadline - now - SPIN_S)
         while time.perf_counter() < deadline:
@@ -235,5 +237,5 @@ class SimBackend:
             self._state = BackendState.OPEN
 
     def counters(self) -> LinkCounters:
-        """No link: all zero, plus ``ticks_skipped`` (paced mode, caller late)."""
-        return LinkCounters(extra={"ticks_skipped": self._ticks_skipped})
+        """No link: all zero, plus ``late_reads`` (paced mode: reads more than a period late)."""
+        return LinkCounters(extra={"late_reads": self._late_reads})
