@@ -135,3 +135,19 @@ def test_sweep_covers_two_parameters() -> None:
 def test_bad_gain_is_rejected(K: list[float]) -> None:
     with pytest.raises(RigInputError):
         analyze_gain(K, Config())
+
+
+def test_claimed_margins_hold_for_the_amplified_lqr_only(lmi_design) -> None:
+    from rig.design import amplified_lqr_gain, prakash_margins
+
+    cfg = Config()
+    claimed = prakash_margins(cfg.design.beta)
+    assert claimed["phase_margin_deg"] == pytest.approx(84.26, abs=0.01)  # eq. (33)
+    m = physical_model(cfg.plant)
+    alqr = loop_margins(m.A, m.B, amplified_lqr_gain(cfg))
+    assert alqr.gain_margin_low <= claimed["gain_margin_low"]
+    assert alqr.gain_margin_high == float("inf")
+    assert alqr.phase_margin_deg >= claimed["phase_margin_deg"]
+    # the robust LMI gain is not bound by them: at K_s = 135 its phase margin is below (33)
+    m135 = physical_model(PlantParams(K_s=135.0))
+    assert loop_margins(m135.A, m135.B, lmi_design.K).phase_margin_deg < claimed["phase_margin_deg"]

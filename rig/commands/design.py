@@ -100,6 +100,7 @@ def _run_design(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     from rig.design.analysis import analyze_gain
     from rig.design.lmi import DEFAULT_EPS, design_lmi
+    from rig.design.riccati import prakash_margins
 
     design = design_lmi(
         config,
@@ -110,6 +111,7 @@ def _run_design(args: argparse.Namespace) -> int:
         form=args.form,
     )
     analysis = analyze_gain(design.K, config, P_scaled=design.P_scaled, scaling=design.scaling, quadratic=False)
+    claimed = prakash_margins(design.beta)
     if not analysis.stable_everywhere:
         raise DesignNotCertifiedError(
             f"the certified gain has a closed-loop pole at Re = {analysis.max_real_pole:.3g} 1/s "
@@ -136,6 +138,7 @@ def _run_design(args: argparse.Namespace) -> int:
         alpha=design.alpha,
         x0=list(design.x0),
         uncertainty=config.to_dict()["uncertainty"],
+        claimed_margins_14_15={k: (None if v == float("inf") else v) for k, v in claimed.items()},
     )
     if args.json:
         print(json.dumps(out))
@@ -164,6 +167,11 @@ def _run_design(args: argparse.Namespace) -> int:
         f" worst Lyapunov margin {cert.worst_margin:.3g} 1/s, cond(P) = {cert.p_condition:.3g}"
     )
     lines.extend(_analysis_lines(analysis))
+    lines.append(
+        f"  (14)-(15) for beta = {design.beta:g}: GM in [{claimed['gain_margin_low']:g}, inf),"
+        f" PM >= {claimed['phase_margin_deg']:.1f} deg hold for the amplified LQR on the nominal plant only;"
+        " the margins above are computed for this gain"
+    )
     print("\n".join(lines))
     return 0
 

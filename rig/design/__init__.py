@@ -8,7 +8,7 @@ Public names (docs/decisions/0001-module-contracts.md): :func:`design_lmi`,
 
 from rig.design.gains import GAIN_NAMES, GainChoice, cached_lmi_design, parse_gain, resolve_gain
 from rig.design.lmi import DEFAULT_EPS, DEFAULT_SCALING, DesignResult, design_lmi
-from rig.design.riccati import amplified_lqr_gain, lqr_gain
+from rig.design.riccati import amplified_lqr_gain, lqr_gain, prakash_margins
 
 __all__ = [
     "DEFAULT_EPS",
@@ -21,5 +21,6 @@ __all__ = [
     "design_lmi",
     "lqr_gain",
     "parse_gain",
+    "prakash_margins",
     "resolve_gain",
 ]

@@ -37,3 +37,21 @@ def lqr_gain(config: Config) -> Matrix:
 def amplified_lqr_gain(config: Config) -> Matrix:
     """Amplified LQR gain ``K_lqr / beta`` (Prakash 1990; margins (14)-(15) hold for it, nominal plant)."""
     return lqr_gain(config) / config.design.beta
+
+
+def prakash_margins(beta: float) -> dict[str, float | str]:
+    """The margins (14)-(15) claimed for beta, labelled with what they are.
+
+    Prakash (1990): for an LQR gain amplified by 1/beta, on the nominal plant,
+    the loop stays stable for every loop-gain factor in [beta/2, inf) (14) and
+    every phase change within +- acos(beta/2) (15). They are not a property of
+    the LMI gain of (13), nor of any gain on the uncertain plant.
+    """
+    import math
+
+    return {
+        "gain_margin_low": beta / 2.0,
+        "gain_margin_high": math.inf,
+        "phase_margin_deg": math.degrees(math.acos(beta / 2.0)),
+        "holds_for": "amplified LQR (K_lqr / beta) on the nominal plant only (Prakash 1990)",
+    }
