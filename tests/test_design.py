@@ -197,3 +197,11 @@ def test_concurrent_designs_share_the_cached_problem_safely(paper_design: lmi.De
         expected = paper_design.K if cfg.uncertainty["K_s"].hi == 450.0 else narrow.K
         assert _rel(r.K, expected) < 1e-4  # solver tolerance; mixed-up parameters would be far off
     assert _rel(narrow.K, paper_design.K) > 1e-3  # the two problems really differ
+
+
+def test_without_uncertainty_the_lmi_recovers_the_riccati_lqr_gain() -> None:
+    # with one vertex and W > 0 the minimum of (13) is the LQR cost for every W, reached by the Riccati gain
+    cfg = Config(uncertainty={})
+    d = design_lmi(cfg, check_sensitivity=False)
+    assert len(d.vertex_values) == 1
+    assert _rel(d.K, lqr_gain(cfg)) < 1e-3
