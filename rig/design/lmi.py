@@ -299,6 +299,9 @@ def _validate(solver: str, u_max: float | None, eps: float, alpha: float | None,
         raise RigInputError(f"solver {solver!r} is not supported; allowed: {', '.join(SOLVERS)}")
     if form not in FORMS:
         raise RigInputError(f"form {form!r} is not known; allowed: {', '.join(FORMS)}")
+    for label, value in (("eps", eps), ("u_max", u_max), ("alpha", alpha)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise RigInputError(f"{label} must be a number, got {value!r}")
     if not (np.isfinite(eps) and eps > 0):
         raise RigInputError(f"eps must be a finite number > 0 (scaled units), got {eps}")
     if u_max is not None and not (np.isfinite(u_max) and u_max > 0):
