@@ -28,6 +28,8 @@ from rig.commands.maneuver_args import (
 from rig.errors import RigInputError
 
 COMPARE_GAINS = ("lmi", "lqr", "paper")
+#: The most control ticks one simulated maneuver may have (memory: ~150 B per tick).
+MAX_TICKS = 5_000_000
 COMPARE_KS = (135.0, 142.0, 450.0)
 
 
@@ -58,7 +60,13 @@ class RunOutcome:
 def _maneuver(args: argparse.Namespace) -> Any:
     from rig.runtime.maneuver import Maneuver
 
-    return Maneuver.step(float(args.reference), float(args.duration))
+    maneuver = Maneuver.step(float(args.reference), float(args.duration))
+    if maneuver.duration_s * float(args.rate) > MAX_TICKS:
+        raise RigInputError(
+            f"--duration {args.duration} s at --rate {args.rate} Hz is {maneuver.duration_s * args.rate:.0f} ticks; "
+            f"allowed up to {MAX_TICKS} (e.g. {MAX_TICKS / 1000:.0f} s at 1 kHz)"
+        )
+    return maneuver
 
 
 def simulate_one(
@@ -75,6 +83,7 @@ def simulate_one(
     from rig.sim.runner import simulate
 
     spec = controller_spec_from_args(args)
+    maneuver = _maneuver(args)
     overrides: dict[str, Any] = {}
     if gain is not None:
         overrides["gain"] = gain
@@ -84,7 +93,6 @@ def simulate_one(
         overrides["xi"] = xi
     if overrides:
         spec = replace(spec, **overrides)
-    maneuver = _maneuver(args)
     config = config_from_args(args)
     plant = sim_plant_from_args(args, config)
     if ks is not None:
