@@ -259,7 +259,6 @@ class DaqEmulator:
         self._armed = False
         self._tripped = False
         self._arm_request = False
-        self._disarm_request = False
         self._applied_v = 0.0
         self._applied_ack = p.NO_ACK
         self._pending: _Pending | None = None
@@ -409,12 +408,8 @@ class DaqEmulator:
             self._skip_after_stall = True
 
     def _latch(self, k: int, prev_k: int, t_k: float) -> SampleFlags:
-        """Step 1 of a tick: arm/disarm requests, then the newest answer becomes the output."""
+        """Step 1 of a tick: an arm request, then the newest answer becomes the output."""
         flags = SampleFlags.NONE
-        if self._disarm_request:
-            self._disarm_request = False
-            self._armed = False
-            self._pending = None
         if self._arm_request:
             self._arm_request = False
             self._armed = True
@@ -502,8 +497,11 @@ class DaqEmulator:
             elif not self._armed:
                 self._arm_request = True
         elif isinstance(msg, p.Disarm):
+            # 0 V at once (for the rest of this period too), not at the next tick.
             self._arm_request = False
-            self._disarm_request = True
+            self._armed = False
+            self._pending = None
+            self._applied_v = 0.0
 
     def _on_command(self, msg: p.CommandMsg, answers: int, now: float) -> None:
         if not self._armed:

@@ -272,7 +272,7 @@ class SerialBackend:
         self._send(p.CommandMsg(min(max(voltage, lo), hi)), ack=command.seq)
 
     def disarm(self) -> None:
-        """0 V from the device's next tick; commands are no longer sent."""
+        """0 V at once (the DAQ applies DISARM on receipt); commands are no longer sent."""
         if self._state is BackendState.ARMED:
             self._state = BackendState.OPEN
         if self._ser is not None and not self._link_lost:

@@ -218,11 +218,12 @@ class SimBackend:
         self._pending_seq = command.seq
 
     def disarm(self) -> None:
-        """0 V from the next sample; commands ignored."""
+        """0 V at once (over the whole current period, as the DAQ does); commands ignored."""
         if self._state is BackendState.ARMED:
             self._state = BackendState.OPEN
         self._arm_request = False
         self._pending = None
+        self._applied_v = 0.0
 
     def close(self) -> None:
         """Disarm and stop. Safe to call twice."""
