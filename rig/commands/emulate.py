@@ -77,13 +77,13 @@ def run_emulate(args: argparse.Namespace) -> int:
         log=_log,
         lockstep=args.lockstep,
     )
-    sys.stdout.write(emulator.device_path + "\n")
-    sys.stdout.flush()
 
     def _stop(signum: int, _frame: Any) -> None:
         emulator.request_stop()
 
     previous = {sig: signal.signal(sig, _stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    sys.stdout.write(emulator.device_path + "\n")  # after the handlers: a signal from now on is logged
+    sys.stdout.flush()
     try:
         summary = emulator.run()
     finally:
