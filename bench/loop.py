@@ -38,12 +38,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from rig.runtime.loop import DEFAULT_SPIN_S, RUN_SWITCH_INTERVAL_S, DeadlineClock  # noqa: E402
+from rig.runtime.loop import (  # noqa: E402
+    DEFAULT_SPIN_S,
+    RUN_SWITCH_INTERVAL_S,
+    DeadlineClock,
+    realtime_scheduling,
+)
 
 
 # ---------------------------------------------------------------------------------------------
-def bare_loop(rate_hz: float, seconds: float) -> dict[str, Any]:
-    """A deadline loop that does nothing per tick: lateness (s) and missed periods."""
+def bare_loop(rate_hz: float, seconds: float, realtime: bool = True) -> dict[str, Any]:
+    """A deadline loop that does nothing per tick (same pacing and scheduling as the control loop)."""
     import gc
 
     n = round(rate_hz * seconds)
@@ -56,14 +61,15 @@ def bare_loop(rate_hz: float, seconds: float) -> dict[str, Any]:
     gc.disable()
     sys.setswitchinterval(RUN_SWITCH_INTERVAL_S)
     try:
-        for k in range(n):
-            lateness[k] = clock.wait() * 1e-9
-            missed += clock.advance(time.perf_counter_ns())
+        with realtime_scheduling(realtime) as active:
+            for k in range(n):
+                lateness[k] = clock.wait() * 1e-9
+                missed += clock.advance(time.perf_counter_ns())
     finally:
         sys.setswitchinterval(old)
         gc.enable()
         gc.unfreeze()
-    return {"lateness": lateness, "compute": None, "ticks": n, "missed": missed}
+    return {"lateness": lateness, "compute": None, "ticks": n, "missed": missed, "realtime": active}
 
 
 def _bare_in_child(rate_hz: float, seconds: float, conn: Any) -> None:
@@ -117,6 +123,7 @@ def sim_run(rate_hz: float, seconds: float, runs_dir: Path) -> dict[str, Any]:
         "ticks": outcome.loop["ticks"],
         "missed": outcome.loop["missed_periods"],
         "status": outcome.status,
+        "realtime": outcome.loop.get("realtime"),
         "writer_cpu_s": outcome.writer["writer_cpu_s"],
         "file_bytes": outcome.writer["file_bytes"],
         "duration_s": seconds,
@@ -254,6 +261,7 @@ def loaded_case(
             "ticks": loop["ticks"],
             "missed": loop["missed_periods"],
             "status": str(h5.attrs["status"]),
+            "realtime": loop.get("realtime"),
             "writer_cpu_s": writer["writer_cpu_s"],
             "file_bytes": path.stat().st_size,
             "duration_s": seconds,
@@ -268,10 +276,10 @@ def row(name: str, r: dict[str, Any]) -> str:
     periods = r["ticks"] + r["missed"]
     pct = 100.0 * r["missed"] / max(periods, 1)
     comp = "" if r.get("compute") is None else f"{np.percentile(np.asarray(r['compute']) * 1e6, 99):9.1f}"
-    extra = ""
+    extra = "  [SCHED_FIFO]" if r.get("realtime") else "  [SCHED_OTHER]"
     if "writer_cpu_s" in r:
         per10 = 10.0 / r["duration_s"]
-        extra = (
+        extra += (
             f"  writer {r['writer_cpu_s'] * per10 * 1e3:6.1f} ms CPU/10s  {r['file_bytes'] * per10 / 1e6:5.2f} MB/10s"
         )
         extra += f"  [{r['status']}]"

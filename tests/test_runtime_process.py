@@ -11,6 +11,9 @@ import pytest
 from rig.runs import list_runs
 from rig.runtime.process import ControllerClient
 
+#: The deadline-miss budget is not under test here: a shared CI machine must not trip it.
+LENIENT = {"max_miss_s": 5.0, "miss_budget_fraction": 1.0}
+
 
 @pytest.fixture
 def client(tmp_path: Path):  # type: ignore[no-untyped-def]
@@ -35,16 +38,18 @@ def test_a_maneuver_streams_samples_and_ends_idle_with_its_file(client: Controll
     status = client.request("status")
     assert status["ok"] and status["state"] == "idle" and status["controller_pid"] == client.pid
     assert client.pid is not None and status["backend"] == "sim" and status["rate_hz"] == 1000.0
-    reply = client.request("start", reference=0.05, duration=1.0, gain="lmi", smc=True)
+    reply = client.request("start", reference=0.05, duration=1.0, gain="lmi", smc=True, **LENIENT)
     assert reply["ok"] and reply["code"] is None
     run_id = reply["run_id"]
     busy = client.request("start", reference=0.05, duration=1.0)
     assert not busy["ok"] and busy["code"] == "busy"
 
     def ended(items: list[dict]) -> bool:  # type: ignore[type-arg]
-        return any(i["type"] == "state" and i.get("status") == "completed" for i in items)
+        return any(i["type"] == "state" and i.get("status") for i in items)
 
     items = _drain_until(client, ended)
+    [final] = [i for i in items if i["type"] == "state" and i.get("status")]
+    assert final["status"] == "completed", final
     batches = [i for i in items if i["type"] == "samples"]
     assert batches
     for key in ("t", "x_ac", "x_pc", "reference", "voltage", "sliding"):
@@ -76,7 +81,7 @@ def test_refusals_estop_reset_and_close_as_stopped(client: ControllerClient, tmp
     assert not refused["ok"] and refused["code"] == "faulted"
     assert client.request("reset")["state"] == "idle"
 
-    run_id = client.request("start", reference=0.1, duration=30.0)["run_id"]
+    run_id = client.request("start", reference=0.1, duration=30.0, **LENIENT)["run_id"]
     _drain_until(client, lambda items: any(i["type"] == "samples" for i in items))
     client.close()
     with h5py.File(tmp_path / f"{run_id}.h5", "r") as h5:
@@ -86,7 +91,7 @@ def test_refusals_estop_reset_and_close_as_stopped(client: ControllerClient, tmp
 
 
 def test_stop_ends_the_run_as_stopped(client: ControllerClient, tmp_path: Path) -> None:
-    run_id = client.request("start", reference=0.1, duration=30.0)["run_id"]
+    run_id = client.request("start", reference=0.1, duration=30.0, **LENIENT)["run_id"]
     _drain_until(client, lambda items: any(i["type"] == "samples" for i in items))
     reply = client.request("stop")
     assert reply["ok"] and reply["run_id"] == run_id and reply["state"] == "idle"

@@ -21,7 +21,9 @@ gaps) are counted and charged to the supervisor's deadline-miss budget.
 The thread never blocks on a subscriber or the disk: it only pushes rows into
 the bounded :class:`~rig.runtime.ring.TickRing`. ``gc`` is frozen and disabled
 for the run (collected after), and the interpreter's switch interval is cut so
-that another thread holding the GIL gives it back quickly.
+that another thread holding the GIL gives it back quickly. Where the OS allows
+it (root or CAP_SYS_NICE), the control thread runs under SCHED_FIFO
+(:func:`realtime_scheduling`), so other processes do not delay its wake-ups.
 """
 
 from __future__ import annotations
@@ -29,10 +31,11 @@ from __future__ import annotations
 import contextlib
 import enum
 import gc
+import os
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -49,6 +52,36 @@ DEFAULT_SPIN_S: float = 300e-6
 DEFAULT_POST_FAULT_S: float = 0.5
 #: Switch interval used during a run, s (Python's default is 5 ms).
 RUN_SWITCH_INTERVAL_S: float = 100e-6
+
+
+#: SCHED_FIFO priority of the control thread when the OS allows it (1..99; kernel threads use 50).
+REALTIME_PRIORITY: int = 40
+
+
+@contextlib.contextmanager
+def realtime_scheduling(enabled: bool = True, priority: int = REALTIME_PRIORITY) -> Iterator[bool]:
+    """Run the calling thread under SCHED_FIFO at ``priority`` if allowed; yields whether it took effect.
+
+    Needs CAP_SYS_NICE (root, or ``setcap cap_sys_nice``); without it the thread stays
+    SCHED_OTHER and this yields False. The previous policy is restored on exit. The
+    kernel's RT throttling (95 % of each second by default) keeps a runaway thread
+    from locking the machine; the loop sleeps most of each period anyway.
+    """
+    if not enabled or not hasattr(os, "sched_setscheduler"):
+        yield False
+        return
+    try:
+        old_policy = os.sched_getscheduler(0)
+        old_param = os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, old_policy, old_param)
 
 
 class RunStatus(enum.Enum):
@@ -125,7 +158,7 @@ class LoopResult:
     missed_periods: int
     overrun_events: int
     trip_tick: int | None = None
-    stats: dict[str, float] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready view."""
@@ -171,6 +204,8 @@ class ControlLoop:
         on_tick: optional cheap callback ``(tick)`` after each publish (tests); must not block.
         post_fault_s: after a trip, keep reading and recording (0 V, disarmed) this long, s, so the
             run shows the coast-down; a stop request or a backend fault ends it sooner.
+        realtime: run the control thread under SCHED_FIFO when the OS allows it
+            (:func:`realtime_scheduling`); otherwise it runs at normal priority.
     """
 
     def __init__(
@@ -185,6 +220,7 @@ class ControlLoop:
         spin_s: float = DEFAULT_SPIN_S,
         on_tick: Callable[[int], None] | None = None,
         post_fault_s: float = DEFAULT_POST_FAULT_S,
+        realtime: bool = True,
     ) -> None:
         self.backend = backend
         self.stack = stack
@@ -196,6 +232,9 @@ class ControlLoop:
         self.spin_s = spin_s
         self.on_tick = on_tick
         self.post_fault_s = float(post_fault_s)
+        self.realtime = realtime
+        #: True when the control thread ran under SCHED_FIFO.
+        self.realtime_active = False
         self.m_per_count = supervisor.limits.m_per_count
         self._stop_reason: str | None = None
         self._thread: threading.Thread | None = None
@@ -249,7 +288,8 @@ class ControlLoop:
             self.backend.arm()
             watchdog.start()
             self.started.set()
-            status = self._ticks(watchdog)
+            with realtime_scheduling(self.realtime) as self.realtime_active:
+                status = self._ticks(watchdog)
         except BackendFault as exc:
             self.supervisor.trip(f"backend fault: {exc.reason}")
         except BackendError as exc:
@@ -272,7 +312,7 @@ class ControlLoop:
             missed_periods=self.missed_periods,
             overrun_events=self.overrun_events,
             trip_tick=self.supervisor.trip_tick,
-            stats=timing_stats(rows["lateness"], rows["compute_time"]),
+            stats={**timing_stats(rows["lateness"], rows["compute_time"]), "realtime": self.realtime_active},
         )
         return self.result
 
@@ -323,6 +363,12 @@ class ControlLoop:
                         return RunStatus.FAULTED if supervisor.faulted else RunStatus.STOPPED
                     continue
                 woke_ns = clock_ns()
+            elif tick == 0:
+                # The first deadline is now: a paced backend (the simulator) starts its own clock at
+                # this first read, so both clocks then agree to within microseconds.
+                woke_ns = pacer.deadline_ns = clock_ns()
+                lateness_ns = 0
+                sample = backend.read(read_timeout_s)
             else:
                 lateness_ns = pacer.wait()
                 woke_ns = clock_ns()

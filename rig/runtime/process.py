@@ -12,7 +12,8 @@ Ops:
   ``link``, ``controller_pid``, ...);
 - ``start``: the maneuver body (``reference`` m, ``duration`` s, ``gain``, ``smc``,
   ``xi``, ``smc_band`` m, ``estimator``, ``sequence`` [[ref m, dwell s], ...],
-  ``travel_limit`` m, ``speed_limit`` m/s); answers ``run_id``. ``busy`` while a run
+  ``travel_limit`` m, ``speed_limit`` m/s, and the deadline-miss budget ``max_miss_s`` s and
+  ``miss_budget_fraction``); answers ``run_id``. ``busy`` while a run
   goes, ``faulted`` while a fault is latched, ``invalid`` for a bad body (nothing moves);
 - ``stop``: the current run ends as ``stopped`` (0 V);
 - ``estop``: 0 V at the next tick, fault latched;
@@ -62,6 +63,8 @@ START_KEYS = frozenset(
         "sequence",
         "travel_limit",
         "speed_limit",
+        "max_miss_s",
+        "miss_budget_fraction",
     }
 )
 
@@ -143,7 +146,14 @@ def _start_request(params: dict[str, Any], rate_hz: float, config: Config) -> tu
         raise RigInputError(f"unknown maneuver field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(START_KEYS))}")
     travel = _number(params, "travel_limit", SafetyLimits().travel_limit_m)
     speed = _number(params, "speed_limit", SafetyLimits().speed_limit_m_s)
-    limits = SafetyLimits(u_max_v=config.design.u_max, travel_limit_m=travel, speed_limit_m_s=speed)
+    defaults = SafetyLimits()
+    limits = SafetyLimits(
+        u_max_v=config.design.u_max,
+        travel_limit_m=travel,
+        speed_limit_m_s=speed,
+        max_miss_s=_number(params, "max_miss_s", defaults.max_miss_s),
+        miss_budget_fraction=_number(params, "miss_budget_fraction", defaults.miss_budget_fraction),
+    )
     sequence = params.get("sequence")
     if sequence:
         try:

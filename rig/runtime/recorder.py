@@ -108,6 +108,7 @@ class RunRecorder:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._writer_error: BaseException | None = None
+        self._realtime_priority: int | None = None
         self.flush_interval_s = DEFAULT_FLUSH_INTERVAL_S
         #: Rows the writer lost because it fell more than the ring's capacity behind.
         self.rows_lost = 0
@@ -167,13 +168,24 @@ class RunRecorder:
             return {name: self._h5[name][()] for name in names if name in self._h5}
 
     # ---- the writer thread ------------------------------------------------------
-    def record_from(self, ring: TickRing, flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S) -> None:
-        """Start a writer thread that appends every new row of ``ring`` and flushes each ``flush_interval_s``."""
+    def record_from(
+        self,
+        ring: TickRing,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        realtime_priority: int | None = None,
+    ) -> None:
+        """Start a writer thread that appends every new row of ``ring`` and flushes each ``flush_interval_s``.
+
+        ``realtime_priority``: run the writer under SCHED_FIFO at this priority (below the
+        control thread's) when allowed, so that other processes cannot preempt it while it
+        holds the GIL the control thread is waiting for. None: normal priority.
+        """
         if not 0.0 < flush_interval_s <= 0.5:
             raise ValueError(f"flush interval must be in (0, 0.5] s, got {flush_interval_s}")
         self._ring = ring
         self._cursor = ring.written
         self.flush_interval_s = flush_interval_s
+        self._realtime_priority = realtime_priority
         self._stop.clear()
         self._thread = threading.Thread(target=self._writer, name="rig-run-writer", daemon=True)
         self._thread.start()
@@ -186,12 +198,16 @@ class RunRecorder:
         self.flushes += 1
 
     def _writer(self) -> None:
+        from rig.runtime.loop import realtime_scheduling
+
         cpu0 = time.thread_time()
+        priority = self._realtime_priority
         try:
-            while not self._stop.wait(self.flush_interval_s):
+            with realtime_scheduling(priority is not None, priority or 1):
+                while not self._stop.wait(self.flush_interval_s):
+                    self._drain()
+                    self.writer_cpu_s = time.thread_time() - cpu0
                 self._drain()
-                self.writer_cpu_s = time.thread_time() - cpu0
-            self._drain()
         except BaseException as exc:  # reported by close(); the loop must never be disturbed
             self._writer_error = exc
         finally:

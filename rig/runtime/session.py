@@ -31,6 +31,9 @@ from rig.runtime.recorder import DEFAULT_FLUSH_INTERVAL_S, RunRecorder
 from rig.runtime.ring import TickRing
 from rig.runtime.safety import SafetyLimits, SafetySupervisor
 
+#: SCHED_FIFO priority of the HDF5 writer thread, below the control thread's (when the OS allows).
+WRITER_PRIORITY: int = 20
+
 
 class SessionBusy(RigError):
     """A run is already going."""
@@ -145,6 +148,8 @@ class RunSession:
         self._lock = threading.Lock()
         self._on_finished: Callable[[RunOutcome], None] | None = None
         self.warnings: list[str] = []
+        #: SCHED_FIFO priority of the writer thread (below the control thread's), None for normal.
+        self.writer_priority: int | None = WRITER_PRIORITY
 
     # ---- state -----------------------------------------------------------------
     @property
@@ -204,7 +209,7 @@ class RunSession:
             loop = ControlLoop(
                 self.backend, stack, self.supervisor, maneuver, self.ring, rate_hz=self.rate_hz, spin_s=self.spin_s
             )
-            recorder.record_from(self.ring, self.flush_interval_s)
+            recorder.record_from(self.ring, self.flush_interval_s, realtime_priority=self.writer_priority)
             self.loop, self.recorder, self.run_id = loop, recorder, recorder.run_id
             self._on_finished = on_finished
             self._maneuver = maneuver
