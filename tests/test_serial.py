@@ -298,7 +298,7 @@ def test_counters_match_injected_faults_and_no_corrupted_frame_is_used() -> None
         host = backend.counters()
         backend.close()
         summary = emu.stop()
-    c = summary["counters"]
+    c = summary["session"]  # from the CONFIGURE of arm() to the DISARM of close(), as the host counts
     assert c["corrupted_tx"] > 5 and c["dropped_tx"] > 5 and c["corrupted_rx"] > 5
     assert host.crc_errors == pytest.approx(c["corrupted_tx"], rel=0.2)
     assert host.seq_gaps == pytest.approx(c["dropped_tx"] + c["corrupted_tx"], rel=0.2)

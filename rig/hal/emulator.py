@@ -163,6 +163,7 @@ class EmulatorSummary:
     final_output_v: float
     rtt_s: list[float] = field(default_factory=list)
     disconnected_at_s: float | None = None
+    session: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready view; round-trip times (sample sent -> its command received) in µs."""
@@ -186,6 +187,7 @@ class EmulatorSummary:
             "max_abs_applied_v": self.max_abs_applied_v,
             "final_output_v": self.final_output_v,
             "disconnected_at_s": self.disconnected_at_s,
+            "session": self.session,
             "rtt_us": stats,
         }
 
@@ -251,6 +253,8 @@ class DaqEmulator:
         self._max_abs_v = 0.0
         self._stall_done = False
         self._skip_after_stall = False
+        self._session_start: dict[str, int] = {}
+        self._session_end: dict[str, int] | None = None
         self._idle()
 
     # ---- state ------------------------------------------------------------------------------------
@@ -325,11 +329,20 @@ class DaqEmulator:
             return False
         return now - self._next_tick < self._watchdog_ms / 1000.0
 
-    def summary(self) -> EmulatorSummary:
-        """The counters, watchdog trips and round-trip times so far."""
+    def _counter_snapshot(self) -> dict[str, int]:
         self.counters.crc_errors_rx = self._decoder.crc_errors
         self.counters.cobs_errors_rx = self._decoder.cobs_errors
         self.counters.overflows_rx = self._splitter.overflows
+        return self.counters.as_dict()
+
+    def session_counters(self) -> dict[str, int]:
+        """The counters of the last session: from its CONFIGURE to the DISARM that ended it (or now)."""
+        end = self._session_end or self._counter_snapshot()
+        return {k: v - self._session_start.get(k, 0) for k, v in end.items()}
+
+    def summary(self) -> EmulatorSummary:
+        """The counters, watchdog trips and round-trip times so far."""
+        self._counter_snapshot()
         return EmulatorSummary(
             device=self.device_path,
             rate_hz=self._rate_hz,
@@ -340,6 +353,7 @@ class DaqEmulator:
             final_output_v=self._applied_v,
             rtt_s=list(self._rtt),
             disconnected_at_s=self._disconnected_at_s,
+            session=self.session_counters(),
         )
 
     def close(self) -> None:
@@ -498,6 +512,8 @@ class DaqEmulator:
                 self._arm_request = True
         elif isinstance(msg, p.Disarm):
             # 0 V at once (for the rest of this period too), not at the next tick.
+            if self._armed and self._session_end is None:
+                self._session_end = self._counter_snapshot()
             self._arm_request = False
             self._armed = False
             self._pending = None
@@ -530,6 +546,8 @@ class DaqEmulator:
             self._send(p.FaultMsg(p.FaultCode.BAD_CONFIG, detail), self._next_seq(), seq, 0, now)
             return
         self._idle()
+        self._session_start = self._counter_snapshot()
+        self._session_end = None
         self._rate_hz = float(msg.rate_hz)
         self._watchdog_ms = int(watchdog_ms)
         self._streaming = True

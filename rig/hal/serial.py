@@ -117,17 +117,21 @@ class SerialBackend:
         self._reset_session()
 
     def _reset_session(self) -> None:
+        self._reset_counters()
+        self._queue: deque[Sample] = deque()
+        self._last_seq: int | None = None
+        self._last_sample_t = time.monotonic()
+        self._last_read_return = math.inf
+        self._tx_seq = 0
+
+    def _reset_counters(self) -> None:
+        """Counters start again at arm(): what counters() reports is the armed run's."""
         self._decoder = p.FrameDecoder()
         self._counters = LinkCounters()
         self._skipped = 0
         self._device_faults = 0
         self._bytes_rx = 0
-        self._queue: deque[Sample] = deque()
-        self._last_seq: int | None = None
-        self._last_sample_t = time.monotonic()
-        self._last_read_return = math.inf
         self._host_stalls = 0
-        self._tx_seq = 0
 
     # ---- properties ---------------------------------------------------------------------------------
     @property
@@ -194,6 +198,7 @@ class SerialBackend:
             return
         if self._state is not BackendState.OPEN:
             raise BackendError(f"serial DAQ on {self.port}: arm() needs open() first")
+        self._reset_counters()
         self._configure()
         seq = None
         deadline = time.monotonic() + max(0.25, 50 * self.period_s)
@@ -299,7 +304,7 @@ class SerialBackend:
         self._state = BackendState.OPEN
 
     def counters(self) -> LinkCounters:
-        """The link counters of this session (``docs/protocol.md`` section 7)."""
+        """The link counters since the last :meth:`arm` (or :meth:`open`) (``docs/protocol.md`` section 7)."""
         c = self._counters
         c.frames_rx = self._decoder.frames
         c.crc_errors = self._decoder.crc_errors
