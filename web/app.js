@@ -198,7 +198,6 @@ function handleLive(message) {
       for (let i = 0; i < n; i++) state.pending[key].push(values[i]);
     }
   } else if (message.type === "state") {
-    const previous = state.status ? state.status.state : null;
     if (message.run_id && message.run_id !== state.runId) {
       state.runId = message.run_id;
       $("live-run").textContent = `run ${message.run_id}`;
@@ -206,7 +205,7 @@ function handleLive(message) {
     }
     if (message.backend) renderStatus(message);
     else pollStatus();
-    if (previous === "running" && message.state !== "running") loadRuns();
+    if (message.state !== "running") loadRuns();
   }
 }
 
@@ -263,19 +262,23 @@ function cartMetrics(metrics, cart) {
   return metrics[cart] || null;
 }
 
+function controllerSpec(run) {
+  return run.controller_spec && typeof run.controller_spec === "object" ? run.controller_spec : null;
+}
+
 function gainText(run) {
-  const controller = run.controller && typeof run.controller === "object" ? run.controller : null;
-  const spec = controller && controller.gain !== undefined ? controller.gain : run.gain_name;
+  const controller = controllerSpec(run);
+  const spec = run.gain_name || (controller ? controller.gain : undefined);
   if (typeof spec === "string" && !spec.includes(",")) return spec;
   const K = Array.isArray(run.gain) ? run.gain : null;
   return K ? `[${K.map((k) => fmt(k, 2)).join(", ")}]` : typeof spec === "string" ? spec : "";
 }
 
 function smcText(run) {
-  const controller = run.controller && typeof run.controller === "object" ? run.controller : null;
-  const smc = controller && controller.smc !== undefined ? controller.smc : run.smc;
-  if (smc === undefined || smc === null) return "";
-  return smc ? "on" : "off";
+  const controller = controllerSpec(run);
+  if (!controller || controller.smc === undefined || controller.smc === null) return "";
+  if (!controller.smc) return "off";
+  return controller.smc_band_m ? `on, off in ±${fmt(controller.smc_band_m * 1000, 1)} mm` : "on";
 }
 
 function runRow(run) {

@@ -26,7 +26,7 @@ router = APIRouter(prefix="/api/runs", tags=["runs"])
 #: Largest max_points a client may ask for.
 MAX_POINTS_LIMIT: int = 100_000
 #: Root attributes shown in the listing besides what rig.runs lists (gain and controller settings).
-LISTED_ATTRS: tuple[str, ...] = ("gain", "gain_name", "smc", "controller", "maneuver", "reference")
+LISTED_ATTRS: tuple[str, ...] = ("gain", "gain_name", "controller", "controller_spec", "maneuver", "reference_m")
 
 _NOT_FOUND = {"model": ErrorAnswer, "description": "No such run."}
 _BUSY = {"model": ErrorAnswer, "description": "The run is still being written."}
