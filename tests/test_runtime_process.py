@@ -97,3 +97,24 @@ def test_stop_ends_the_run_as_stopped(client: ControllerClient, tmp_path: Path) 
     assert reply["ok"] and reply["run_id"] == run_id and reply["state"] == "idle"
     [info] = list_runs(tmp_path)
     assert info.status == "stopped" and info.fault_reason == "stopped by the operator"
+
+
+def test_sigterm_to_the_controller_process_closes_the_run_as_stopped(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    client = ControllerClient(backend="sim", runs_dir=tmp_path)
+    client.start()
+    try:
+        run_id = client.request("start", reference=0.1, duration=30.0, **LENIENT)["run_id"]
+        _drain_until(client, lambda items: any(i["type"] == "samples" for i in items))
+        assert client.pid is not None
+        os.kill(client.pid, signal.SIGTERM)
+        assert client._process is not None
+        client._process.join(60.0)
+        assert not client._process.is_alive()
+    finally:
+        client.close()
+    [info] = list_runs(tmp_path)
+    assert info.run_id == run_id and info.status == "stopped"
+    assert "SIGTERM" in info.fault_reason

@@ -349,6 +349,7 @@ class ControlLoop:
         on_tick = self.on_tick
         t0_device: float | None = None
         arrival_offset_ns: int | None = None
+        drift_ns = max(1, round(self.period_s * 1e6))  # 1000 ppm of a period, ns
         last_seq: int | None = None
         fault_t_s: float | None = None
         post_fault_s = self.post_fault_s
@@ -381,6 +382,8 @@ class ControlLoop:
                 offset = woke_ns - round(t_s * 1e9)
                 if arrival_offset_ns is None or offset < arrival_offset_ns:
                     arrival_offset_ns = offset
+                else:  # follow a slow drift of the device clock (up to 1000 ppm): lateness is jitter
+                    arrival_offset_ns += drift_ns
                 lateness_ns = offset - arrival_offset_ns
                 if last_seq is not None:
                     gap = ((sample.seq - last_seq) & 0xFFFFFFFF) - 1

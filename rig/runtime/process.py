@@ -187,6 +187,8 @@ def _start_request(params: dict[str, Any], rate_hz: float, config: Config) -> tu
 def _controller_main(cmd: Connection, out: Connection, settings: dict[str, Any]) -> None:
     """The controller process's entry point (see the module docstring)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server decides when we stop, over the pipe
+    terminate = threading.Event()
+    signal.signal(signal.SIGTERM, lambda _signum, _frame: terminate.set())  # SIGTERM: close as stopped
     from rig.hal.base import BackendState
     from rig.hal.factory import make_backend
     from rig.runtime.session import RunSession, SessionBusy, SessionFaulted
@@ -259,7 +261,7 @@ def _controller_main(cmd: Connection, out: Connection, settings: dict[str, Any])
 
     cmd.send(_reply(pid=os.getpid(), info=str(backend.info)))
     try:
-        while True:
+        while not terminate.is_set():
             try:
                 if not cmd.poll(0.2):
                     continue
@@ -278,7 +280,7 @@ def _controller_main(cmd: Connection, out: Connection, settings: dict[str, Any])
             except (BrokenPipeError, OSError):
                 break
     finally:
-        session.stop("controller process closing")
+        session.stop("controller process terminated (SIGTERM)" if terminate.is_set() else "controller process closing")
         session.wait(30.0)
         with contextlib.suppress(Exception):
             backend.disarm()
