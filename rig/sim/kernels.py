@@ -79,7 +79,8 @@ def _drive(gam, r, v_motor, d_ac, d_pc):
 
 @njit(**_JIT)
 def _row(phi, r, x0, x1, x2, x3, x4, b):
-    return phi[r, 0] * x0 + phi[r, 1] * x1 + phi[r, 2] * x2 + phi[r, 3] * x3 + phi[r, 4] * x4 + b
+    # summed as a tree (short dependency chain: the sub-steps are latency-bound)
+    return (phi[r, 0] * x0 + phi[r, 1] * x1) + ((phi[r, 2] * x2 + phi[r, 3] * x3) + (phi[r, 4] * x4 + b))
 
 
 @njit(**_JIT)
@@ -99,11 +100,11 @@ def substep(x0, x1, x2, x3, x4, stuck_ac, stuck_pc, phi, gam, par, b0, b1, b2, b
     w4 = _row(phi, 4, x0, x1, x2, x3, x4, b4)
     f_ac, stick_ac = _friction(w2, inv_g_ac, stuck_ac, par[PAR_FC_AC], par[PAR_FS_AC])
     f_pc, stick_pc = _friction(w3, inv_g_pc, stuck_pc, par[PAR_FC_PC], par[PAR_FS_PC])
-    n0 = w0 + gam[0, 1] * f_ac + gam[0, 2] * f_pc
-    n1 = w1 + gam[1, 1] * f_ac + gam[1, 2] * f_pc
-    n2 = w2 + gam[2, 1] * f_ac + gam[2, 2] * f_pc
-    n3 = w3 + gam[3, 1] * f_ac + gam[3, 2] * f_pc
-    n4 = w4 + gam[4, 1] * f_ac + gam[4, 2] * f_pc
+    n0 = w0 + (gam[0, 1] * f_ac + gam[0, 2] * f_pc)
+    n1 = w1 + (gam[1, 1] * f_ac + gam[1, 2] * f_pc)
+    n2 = w2 + (gam[2, 1] * f_ac + gam[2, 2] * f_pc)
+    n3 = w3 + (gam[3, 1] * f_ac + gam[3, 2] * f_pc)
+    n4 = w4 + (gam[4, 1] * f_ac + gam[4, 2] * f_pc)
     if stick_ac:
         n2 = 0.0
         if stuck_ac:

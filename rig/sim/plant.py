@@ -29,8 +29,8 @@ from rig.sim import kernels as k
 
 Array = NDArray[np.float64]
 
-#: Default integration sub-step, s (4 per 1 ms control period; see docs/simulator.md for convergence).
-DEFAULT_STEP_S: float = 2.5e-4
+#: Default integration sub-step, s (2 per 1 ms control period; docs/simulator.md shows the convergence).
+DEFAULT_STEP_S: float = 5e-4
 
 
 @dataclass(frozen=True)
