@@ -21,6 +21,7 @@ REFUSAL_STATUS: dict[str, int] = {
 }
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorAnswer, "description": "The body could not be parsed (not JSON, or not UTF-8)."},
     401: {"model": ErrorAnswer, "description": "A token is required and was missing or wrong."},
     409: {"model": ErrorAnswer, "description": "A maneuver is already running."},
     422: {"model": ErrorAnswer, "description": "A field is out of its limits or malformed."},
@@ -62,7 +63,7 @@ def get_info(request: Request) -> ServerInfo:
     status_code=status.HTTP_201_CREATED,
     response_model=RunCreated,
     dependencies=[Depends(require_token)],
-    responses={k: _ERRORS[k] for k in (401, 409, 422, 503)},
+    responses={k: _ERRORS[k] for k in (400, 401, 409, 422, 503)},
 )
 def post_maneuver(body: ManeuverRequest, request: Request) -> RunCreated:
     """Start a maneuver; answers the id of the run being recorded."""

@@ -41,6 +41,7 @@ def run_design(body: DesignRequest) -> dict[str, Any]:
     "/design",
     dependencies=[Depends(require_token)],
     responses={
+        400: {"model": ErrorAnswer, "description": "The body could not be parsed (not JSON, or not UTF-8)."},
         401: {"model": ErrorAnswer, "description": "A token is required and was missing or wrong."},
         422: {"model": ErrorAnswer, "description": "Bad parameters, or the design could not be certified."},
     },
