@@ -33,6 +33,8 @@ import pytest
 from rig.hal.emulator import EmulatorProcess
 from rig.hal.serial import SerialBackend
 
+pytestmark = pytest.mark.slow
+
 RATE = "100"
 BUDGET = ("--max-miss-ms", "5000", "--miss-budget", "0.9")
 MANEUVER = ("--reference", "0.1", "--duration", "4", "--rate", RATE, "--seed", "0", *BUDGET)
