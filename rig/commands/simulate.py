@@ -99,6 +99,8 @@ def simulate_one(
         plant = replace(plant, K_s=ks)
     settings = sim_settings_from_args(args)
     ideal = bool(args.ideal)
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise RigInputError(f"--out {args.out} exists and is not a directory")
     stack = build_stack(spec, config)
     result = simulate(stack, plant, settings, maneuver.reference_at, maneuver.duration_s, args.seed, ideal=ideal)
     metrics = result.metrics(float(args.reference))
@@ -140,8 +142,6 @@ def _record(
     from rig.runtime.recorder import RunRecorder
 
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise RigInputError(f"--out {out_dir} exists and is not a directory")
     attrs = stack.attrs()
     attrs.update(
         ks=plant.K_s,
@@ -155,7 +155,10 @@ def _record(
         reference_m=float(maneuver.reference_at(0.0)),
         metrics_source="true_position",
     )
-    recorder = RunRecorder(out, attrs)
+    try:
+        recorder = RunRecorder(out, attrs)
+    except OSError as exc:
+        raise RigInputError(f"--out {out_dir}: cannot write a run file there ({exc.strerror or exc})") from None
     try:
         recorder.append(result.datasets())
     except BaseException:
