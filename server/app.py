@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,7 @@ def create_app(
     *,
     token: str | None = None,
     viser_port: int | None = None,
+    viser_stats: Callable[[], dict[str, int]] | None = None,
     web_dir: Path = WEB_DIR,
 ) -> FastAPI:
     """The app serving ``service`` (already started), the runs in ``runs_dir`` and the page in ``web_dir``.
@@ -60,6 +62,7 @@ def create_app(
         runs_dir: folder of the HDF5 run files.
         token: when set, every POST needs ``Authorization: Bearer <token>``.
         viser_port: port of the viser view on the same host (told to the page), or None.
+        viser_stats: the viser view's figures (clients, frames pushed), added to GET /api/status.
         web_dir: folder of the operator page.
     """
     app = FastAPI(
@@ -73,6 +76,7 @@ def create_app(
     app.state.runs_dir = Path(runs_dir)
     app.state.token_guard = TokenGuard(token)
     app.state.viser_port = viser_port
+    app.state.viser_stats = viser_stats
     app.add_exception_handler(RequestValidationError, _validation_error)
     for module in (control, runs, design, live):
         app.include_router(module.router)

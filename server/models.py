@@ -190,6 +190,7 @@ class Status(BaseModel):
     loop: dict[str, Any] = Field(default_factory=dict, description="Loop statistics (lateness s, overruns, ...).")
     link: dict[str, Any] = Field(default_factory=dict, description="Link counters (frames, CRC errors, gaps, ...).")
     controller_pid: int | None = Field(None, description="Process id of the controller process.")
+    viser: dict[str, int] | None = Field(None, description="The 3D view: port, connected clients, frames pushed.")
 
 
 class ServerInfo(BaseModel):

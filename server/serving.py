@@ -104,8 +104,8 @@ def _make_server_class() -> type:
 def serve(options: ServeOptions) -> int:
     """Run the server until Ctrl-C or SIGTERM; returns the exit status."""
     import uvicorn
-    from rig.runtime.process import ControllerClient
 
+    from rig.runtime.process import ControllerClient
     from server.app import create_app
     from server.auth import TokenGuard
     from server.rig_service import RigService
@@ -130,7 +130,13 @@ def serve(options: ServeOptions) -> int:
         if options.viser_port is not None:
             view = ViserView(service, options.host, options.viser_port, TokenGuard(token))
             view.start()
-        app = create_app(service, runs_dir, token=token, viser_port=view.port if view else None)
+        app = create_app(
+            service,
+            runs_dir,
+            token=token,
+            viser_port=view.port if view else None,
+            viser_stats=view.stats if view else None,
+        )
         config = uvicorn.Config(
             app,
             host=options.host,

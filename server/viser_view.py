@@ -84,6 +84,10 @@ class ViserView:
         self._build_gui()
         self._thread = threading.Thread(target=self._display_loop, name="viser-display", daemon=True)
 
+    def stats(self) -> dict[str, int]:
+        """Connected viser clients and frames pushed so far (for GET /api/status)."""
+        return {"port": self.port, "clients": len(self.server.get_clients()), "frames_pushed": self.frames_pushed}
+
     @property
     def port(self) -> int:
         """The port viser actually bound (it moves on if the asked one is taken)."""
@@ -130,8 +134,8 @@ class ViserView:
             thickness=0.003,
         )
         self._label = scene.add_label("/label", "idle", position=(0.0, 0.0, 0.2))
-        self.server.initial_camera.position = (0.0, -0.9, 0.45)
-        self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
+        self.server.initial_camera.position = (0.05, -0.75, 0.32)
+        self.server.initial_camera.look_at = (0.05, 0.0, 0.02)
 
     def _apply(self, frame: LatestFrame) -> None:
         """Move the scene to ``frame`` (called inside one ``atomic()`` block)."""
@@ -143,8 +147,8 @@ class ViserView:
         self._references["passive"].position = (CART_ZERO_OFFSET_M + frame.reference, 0.0, 0.06)
         self._spring.points = spring_segments(x_active + CART_SIZE_M[0] / 2, x_passive - CART_SIZE_M[0] / 2)
         text = (
-            f"{frame.state}  t = {frame.t:.2f} s  x_ac = {frame.x_ac * 1000:.1f} mm  "
-            f"x_pc = {frame.x_pc * 1000:.1f} mm  V = {frame.voltage:.2f} V"
+            f"{frame.state} · t {frame.t:.2f} s · x_ac {frame.x_ac * 1000:.1f} mm · "
+            f"x_pc {frame.x_pc * 1000:.1f} mm · {frame.voltage:+.2f} V"
         )
         if frame.fault_reason:
             text += f"  fault: {frame.fault_reason}"

@@ -362,11 +362,11 @@ async function overlayRuns() {
     }
   }
   Plotly.react("overlay-plot", traces, {
-    margin: { l: 60, r: 10, t: 30, b: 40 },
-    title: { text: `Overlay of ${ids.length} runs`, font: { size: 14 } },
+    margin: { l: 60, r: 10, t: 40, b: 40 },
+    title: { text: `Overlay of ${ids.length} runs`, font: { size: 14 }, x: 1, xanchor: "right" },
     xaxis: { title: { text: "time [s]" } },
     yaxis: { title: { text: "position [m]" } },
-    legend: { orientation: "h", y: -0.25 },
+    legend: { orientation: "h", x: 0, y: 1.0, yanchor: "bottom", xanchor: "left" },
   });
   $("overlay-message").textContent = `${ids.length} runs overlaid`;
 }

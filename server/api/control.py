@@ -43,9 +43,13 @@ def refusal_to_http(exc: CommandRefused) -> HTTPException:
 def get_status(request: Request) -> dict[str, Any]:
     """The rig's state: idle, running or faulted, with loop statistics and link counters."""
     try:
-        return service_of(request).status()
+        status = service_of(request).status()
     except CommandRefused as exc:
         raise refusal_to_http(exc) from exc
+    viser_stats = request.app.state.viser_stats
+    if viser_stats is not None:
+        status["viser"] = viser_stats()
+    return status
 
 
 @router.get("/info", response_model=ServerInfo)
