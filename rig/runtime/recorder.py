@@ -89,6 +89,8 @@ class RunRecorder:
         self.path = self.runs_dir / f"{self.run_id}.h5"
         self._lock = threading.Lock()
         self._h5 = h5py.File(self.path, "w")
+        self._datasets: dict[str, h5py.Dataset] = {}
+        self._lengths: dict[str, int] = {}
         with _WRITING_LOCK:
             _WRITING.add(self.path.resolve())
         write_attrs(self._h5, attrs)
@@ -139,20 +141,26 @@ class RunRecorder:
                 self._h5.flush()
 
     def _append(self, block: Mapping[str, np.ndarray]) -> None:
+        datasets, lengths = self._datasets, self._lengths
         for name, data in block.items():
             arr = np.asarray(data)
-            if name not in self._h5:
-                self._h5.create_dataset(
+            ds = datasets.get(name)
+            if ds is None:
+                ds = self._h5.create_dataset(
                     name,
                     data=arr,
                     maxshape=(None, *arr.shape[1:]),
                     chunks=(max(CHUNK_ROWS, min(4096, len(arr))), *arr.shape[1:]),
                 )
-            else:
-                ds = self._h5[name]
-                n = ds.shape[0]
+                datasets[name] = ds
+                lengths[name] = len(arr)
+            elif len(arr):
+                n = lengths[name]
+                lengths[name] = n + len(arr)
                 ds.resize(n + len(arr), axis=0)
-                ds[n:] = arr
+                # write_direct from a contiguous copy: cheaper than ds[n:] = a strided view, and
+                # every h5py call holds the GIL that the control thread may be waiting for.
+                ds.write_direct(np.ascontiguousarray(arr), dest_sel=np.s_[n : n + len(arr)])
 
     def append_rows(self, rows: np.ndarray, flush: bool = True) -> None:
         """Append structured rows (:data:`rig.runtime.ring.TICK_DTYPE`), one dataset per field."""
