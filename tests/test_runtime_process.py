@@ -118,3 +118,17 @@ def test_sigterm_to_the_controller_process_closes_the_run_as_stopped(tmp_path: P
     [info] = list_runs(tmp_path)
     assert info.run_id == run_id and info.status == "stopped"
     assert "SIGTERM" in info.fault_reason
+
+
+def test_client_limit_defaults_apply_to_every_run(tmp_path: Path) -> None:
+    from rig.errors import RigInputError
+
+    with pytest.raises(RigInputError, match="unknown safety limit"):
+        ControllerClient(limits={"colour_m": 1.0})
+    client = ControllerClient(backend="sim", runs_dir=tmp_path, limits={"travel_limit_m": 0.05})
+    client.start()
+    try:
+        refused = client.request("start", reference=0.1, duration=1.0)
+        assert not refused["ok"] and refused["code"] == "invalid" and "0.05" in refused["error"]
+    finally:
+        client.close()

@@ -34,11 +34,13 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import multiprocessing as mp
 import os
 import signal
 import threading
 import time
+from collections.abc import Mapping
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -135,8 +137,13 @@ def _number(params: dict[str, Any], key: str, default: float | None) -> float | 
     return float(value)
 
 
-def _start_request(params: dict[str, Any], rate_hz: float, config: Config) -> tuple[Any, Any, Any]:
-    """(ControllerSpec, Maneuver, SafetyLimits) of a ``start`` body; RigInputError names the bad field."""
+def _start_request(
+    params: dict[str, Any], rate_hz: float, config: Config, limit_defaults: Mapping[str, float] | None = None
+) -> tuple[Any, Any, Any]:
+    """(ControllerSpec, Maneuver, SafetyLimits) of a ``start`` body; RigInputError names the bad field.
+
+    ``limit_defaults`` are :class:`SafetyLimits` field values that replace the built-in defaults.
+    """
     from rig.control.stack import ControllerSpec
     from rig.runtime.maneuver import DEFAULT_DURATION_S, DEFAULT_REFERENCE_M, Maneuver
     from rig.runtime.safety import SafetyLimits
@@ -144,11 +151,11 @@ def _start_request(params: dict[str, Any], rate_hz: float, config: Config) -> tu
     unknown = sorted(set(params) - START_KEYS)
     if unknown:
         raise RigInputError(f"unknown maneuver field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(START_KEYS))}")
-    travel = _number(params, "travel_limit", SafetyLimits().travel_limit_m)
-    speed = _number(params, "speed_limit", SafetyLimits().speed_limit_m_s)
-    defaults = SafetyLimits()
-    limits = SafetyLimits(
-        u_max_v=config.design.u_max,
+    defaults = dataclasses.replace(SafetyLimits(u_max_v=config.design.u_max), **dict(limit_defaults or {}))
+    travel = _number(params, "travel_limit", defaults.travel_limit_m)
+    speed = _number(params, "speed_limit", defaults.speed_limit_m_s)
+    limits = dataclasses.replace(
+        defaults,
         travel_limit_m=travel,
         speed_limit_m_s=speed,
         max_miss_s=_number(params, "max_miss_s", defaults.max_miss_s),
@@ -229,7 +236,7 @@ def _controller_main(cmd: Connection, out: Connection, settings: dict[str, Any])
             return _reply(**session.status(), backend=settings["backend"], controller_pid=os.getpid())
         if op == "start":
             try:
-                spec, maneuver, limits = _start_request(params, rate_hz, config)
+                spec, maneuver, limits = _start_request(params, rate_hz, config, settings["limits"])
                 run_id = session.start(spec, maneuver, limits, on_finished=finished)
             except SessionBusy as exc:
                 return _reply(False, str(exc), "busy")
@@ -306,6 +313,9 @@ class ControllerClient:
         seed: the simulated plant's seed.
         paced: run the simulator in real time (the server always wants True).
         sim_settings: a :class:`rig.sim.plant.SimSettings` (default: the simulator's).
+        limits: :class:`rig.runtime.safety.SafetyLimits` field values that replace the built-in
+            defaults for every run (e.g. ``{"travel_limit_m": 0.25, "max_miss_s": 0.05}``);
+            a ``start`` body still overrides ``travel_limit``, ``speed_limit`` and the miss budget.
     """
 
     def __init__(
@@ -319,7 +329,14 @@ class ControllerClient:
         seed: int | None = 0,
         paced: bool = True,
         sim_settings: Any = None,
+        limits: Mapping[str, float] | None = None,
     ) -> None:
+        from rig.runtime.safety import SafetyLimits
+
+        try:
+            SafetyLimits(**dict(limits or {}))
+        except TypeError as exc:
+            raise RigInputError(f"unknown safety limit in {dict(limits or {})}: {exc}") from None
         self.settings: dict[str, Any] = {
             "backend": backend,
             "device": device,
@@ -329,6 +346,7 @@ class ControllerClient:
             "seed": seed,
             "paced": paced,
             "sim_settings": sim_settings,
+            "limits": dict(limits or {}),
         }
         self._process: mp.process.BaseProcess | None = None
         self._cmd: Connection | None = None
