@@ -5,8 +5,9 @@ process on pyserial, the control loop, the HDF5 file reopened afterwards.
 
 Rates and budgets. This shared VM stalls whole processes for tens of ms (a
 spinning loop sees gaps up to ~80 ms; see the report of issue 4), so:
-- the link runs at 100 Hz: the host watchdog is 10 periods by specification
-  (100 ms here; at 1 kHz, 10 ms, the machine alone would trip it);
+- the link runs at 100 Hz (50 Hz for the trajectory comparison): the host
+  watchdog is 10 periods by specification (100 ms here; at 1 kHz, 10 ms, the
+  machine alone trips it: measured, `rig run` at 1 kHz faulted within 0.01-2.3 s);
 - the device watchdog is 250 ms except where the watchdog itself is tested;
 - both runs get `--max-miss-ms 5000 --miss-budget 0.9`, the runtime's
   deadline-miss budget, so that a stall of the machine does not end them;
@@ -38,6 +39,8 @@ pytestmark = pytest.mark.slow
 RATE = "100"
 BUDGET = ("--max-miss-ms", "5000", "--miss-budget", "0.9")
 MANEUVER = ("--reference", "0.1", "--duration", "4", "--rate", RATE, "--seed", "0", *BUDGET)
+#: The trajectory comparison at 50 Hz: 10 periods are 200 ms, the most margin against a stall of the machine.
+MATCH_MANEUVER = ("--reference", "0.1", "--duration", "4", "--rate", "50", "--seed", "0", *BUDGET)
 
 
 def _rig_run(*args: str, out: Path) -> tuple[int, dict[str, Any], str]:
@@ -61,7 +64,14 @@ def _only_file(out: Path) -> Path:
 def test_serial_run_completes_the_step_and_matches_sim(tmp_path: Path) -> None:
     with EmulatorProcess("--lockstep", "--seed", "0", "--watchdog-ms", "250") as emu:
         rc, serial, err = _rig_run(
-            "--backend", "serial", "--device", emu.path, "--watchdog-ms", "250", *MANEUVER, out=tmp_path / "serial"
+            "--backend",
+            "serial",
+            "--device",
+            emu.path,
+            "--watchdog-ms",
+            "250",
+            *MATCH_MANEUVER,
+            out=tmp_path / "serial",
         )
         emu_summary = emu.stop()
     assert rc == 0, err
@@ -70,7 +80,7 @@ def test_serial_run_completes_the_step_and_matches_sim(tmp_path: Path) -> None:
     assert serial["link"]["crc_errors"] == 0 and serial["link"]["seq_gaps"] == 0
     assert emu_summary["max_abs_applied_v"] <= 6.0
 
-    rc, sim, err = _rig_run("--backend", "sim", *MANEUVER, out=tmp_path / "sim")
+    rc, sim, err = _rig_run("--backend", "sim", *MATCH_MANEUVER, out=tmp_path / "sim")
     assert rc == 0, err
     assert sim["status"] == "completed"
 
@@ -78,7 +88,7 @@ def test_serial_run_completes_the_step_and_matches_sim(tmp_path: Path) -> None:
         assert fa.attrs["status"] == "completed"
         pos_serial, pos_sim = fa["position"][:], fb["position"][:]
         t_serial, t_sim = fa["time"][:], fb["time"][:]
-    assert len(pos_serial) == len(pos_sim) >= 400  # 4 s at 100 Hz
+    assert len(pos_serial) == len(pos_sim) >= 200  # 4 s at 50 Hz
     np.testing.assert_allclose(t_serial, t_sim, atol=1e-9)
     assert np.max(np.abs(pos_serial - pos_sim)) <= 1e-3  # m
     # The step was made: both carts got most of the way to 0.1 m.
