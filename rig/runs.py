@@ -151,10 +151,14 @@ def list_runs(runs_dir: str | Path = DEFAULT_RUNS_DIR) -> list[RunInfo]:
     return [run_info(f) for f in files]
 
 
-def run_path(runs_dir: str | Path, run_id: str) -> Path:
-    """The file of run ``run_id`` (an id, a unique id prefix, or a path to a file). Raises RigInputError."""
+def run_path(runs_dir: str | Path, run_id: str, allow_path: bool = False) -> Path:
+    """The file of run ``run_id`` in ``runs_dir`` (an id or a unique id prefix). Raises RigInputError.
+
+    ``allow_path`` (the command line) also accepts a path to a ``.h5`` file anywhere;
+    the server never sets it, so a request can only name runs inside its runs directory.
+    """
     direct = Path(run_id)
-    if direct.suffix == ".h5" and direct.is_file():
+    if allow_path and direct.suffix == ".h5" and direct.is_file():
         return direct
     d = Path(runs_dir)
     if "/" in run_id or "\\" in run_id or run_id.startswith("."):

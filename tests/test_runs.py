@@ -112,3 +112,11 @@ def test_cli_ls_show_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert main(["runs", "show", "missing", "--runs", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "no run 'missing'" in err and err.count("\n") == 1
+
+
+def test_a_path_is_accepted_only_when_allowed(tmp_path: Path) -> None:
+    other = tmp_path / "elsewhere"
+    path = _step_run(other, "20260101T000000-000-cccc")
+    with pytest.raises(RigInputError):
+        run_path(tmp_path, str(path))
+    assert run_path(tmp_path, str(path), allow_path=True) == path

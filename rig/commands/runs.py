@@ -80,7 +80,7 @@ def _ls(args: argparse.Namespace) -> int:
 def _show(args: argparse.Namespace) -> int:
     from rig.runs import open_run, run_path, summary
 
-    info = summary(open_run(run_path(args.runs, args.run_id)))
+    info = summary(open_run(run_path(args.runs, args.run_id, allow_path=True)))
     if args.json:
         print(json.dumps(info, default=float))
         return 0
@@ -104,7 +104,7 @@ def _show(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from rig.runs import export_csv, open_run, run_path
 
-    run = open_run(run_path(args.runs, args.run_id))
+    run = open_run(run_path(args.runs, args.run_id, allow_path=True))
     n = export_csv(run, args.csv)
     sys.stderr.write(f"wrote {n} rows of run {run.run_id} to {args.csv}\n")
     return 0
