@@ -13,6 +13,7 @@ import random
 import struct
 import threading
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,30 @@ def test_lockstep_link_reproduces_the_simulator_backend() -> None:
     assert summary["counters"]["missed_answers"] == 0
     assert max(abs(c[0]) for c in sim) > 1000  # the carts moved
     assert serial == sim
+
+
+def test_emulator_plant_options_reach_its_plant() -> None:
+    """`rig emulate --ks 300 --friction off` is the simulator with K_s = 300 N/m and no friction."""
+
+    def run(backend: SerialBackend | SimBackend) -> list[tuple[int, int]]:
+        backend.open()
+        backend.arm()
+        sample = backend.read(1.0)
+        out = []
+        for k in range(120):
+            backend.write(Command(3.0 if (k // 30) % 2 == 0 else -3.0, sample.seq))
+            sample = backend.read(1.0)
+            out.append(sample.counts)
+        backend.close()
+        return out
+
+    plant = replace(PlantParams(), K_s=300.0)
+    sim = run(SimBackend(plant, SimSettings().without_friction(), rate_hz=RATE_HZ, seed=0))
+    default = run(SimBackend(PlantParams(), SimSettings(), rate_hz=RATE_HZ, seed=0))
+    with EmulatorProcess("--lockstep", "--ks", "300", "--friction", "off", *SLOW_WATCHDOG) as emu:
+        serial = run(SerialBackend(emu.path, rate_hz=RATE_HZ))
+    assert serial == sim
+    assert serial != default
 
 
 # ---- bad ports: one line naming the port and the cause ------------------------------------------
