@@ -22,8 +22,13 @@ from server.live import LiveHub
 
 log = logging.getLogger(__name__)
 
-#: How often the pump drains the controller process and publishes one message, Hz.
-PUMP_RATE_HZ: float = 40.0
+#: How often the pump looks for new batches from the controller process, Hz. It publishes one message
+#: per look that found something, so WebSocket clients get the publisher's rate (25 Hz), with at most
+#: 1/PUMP_RATE_HZ of added delay.
+PUMP_RATE_HZ: float = 100.0
+#: GET /api/status is answered from a copy at most this old, s: REST clients polling fast then cost
+#: the controller process at most 1/STATUS_MAX_AGE_S status requests per second. Commands refresh it.
+STATUS_MAX_AGE_S: float = 0.1
 #: At most this many samples per published message (the rest is decimated away).
 MAX_POINTS_PER_MESSAGE: int = 50
 #: The per-sample fields of a samples batch (s, m, m, m, V, sliding variable).
@@ -104,6 +109,9 @@ class RigService:
         self._latest_lock = threading.Lock()
         self._latest = LatestFrame()
         self._stop = threading.Event()
+        self._status_lock = threading.Lock()
+        self._status_cache: tuple[float, dict[str, Any]] | None = None
+        self._state_generation = 0  # bumped by every command and state event: older status copies are stale
         self._pump: threading.Thread | None = None
         self._closed = False
 
@@ -137,6 +145,8 @@ class RigService:
         try:
             with self._request_lock:
                 reply = self.client.request(op, **params)
+                if op != "status":
+                    self._forget_status()  # a command changes the state: the next status asks again
         except CommandRefused:
             raise
         except Exception as exc:  # the process died or the pipe broke: the API answers 503
@@ -147,13 +157,25 @@ class RigService:
             raise CommandRefused(str(code), str(reply.get("error") or f"{op} was refused"))
         return reply
 
-    def status(self) -> dict[str, Any]:
-        """The controller's status, with ``backend`` and ``controller_pid`` filled in."""
-        reply = self._request("status")
-        out = {k: v for k, v in reply.items() if k not in ("ok", "error", "code")}
-        out.setdefault("backend", self.backend)
-        out["controller_pid"] = self.controller_pid
-        return out
+    def status(self, max_age_s: float = STATUS_MAX_AGE_S) -> dict[str, Any]:
+        """The controller's status (a copy at most ``max_age_s`` old), with ``backend`` and ``controller_pid``."""
+        with self._status_lock:
+            cached = self._status_cache
+            if cached is not None and time.monotonic() - cached[0] <= max_age_s:
+                return dict(cached[1])
+            generation = self._state_generation
+            reply = self._request("status")
+            out = {k: v for k, v in reply.items() if k not in ("ok", "error", "code")}
+            out.setdefault("backend", self.backend)
+            out["controller_pid"] = self.controller_pid
+            if generation == self._state_generation:
+                self._status_cache = (time.monotonic(), out)
+            return dict(out)
+
+    def _forget_status(self) -> None:
+        """Drop the status copy (without waiting for a status request in flight)."""
+        self._state_generation += 1
+        self._status_cache = None
 
     def start_maneuver(self, params: dict[str, Any]) -> str:
         """Start a maneuver (params as the ``start`` op takes them); returns the run id."""
@@ -209,6 +231,7 @@ class RigService:
         for event in events:
             if event.get("type") == "state":
                 self._remember_state(event)
+                self._forget_status()
             self.hub.publish(event)
 
     def _remember_samples(self, message: dict[str, Any]) -> None:

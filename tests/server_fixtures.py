@@ -26,7 +26,7 @@ STARTUP_WAIT_S: float = 120.0
 RUN_WAIT_S: float = 120.0
 #: Control rate of the test servers, Hz: low enough that a loaded 2-core CI machine keeps its deadlines
 #: (these tests are about the API; the loop's rate has its own benchmark).
-TEST_RATE_HZ: float = 250.0
+TEST_RATE_HZ: float = 100.0
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
