@@ -8,6 +8,8 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -222,3 +224,41 @@ def test_docs_and_page_load_nothing_from_outside(server: ServerProcess) -> None:
     assert "https://" not in page.text
     plotly_js = server.get("/vendor/plotly.min.js")
     assert plotly_js.status_code == 200 and len(plotly_js.content) > 1_000_000
+
+
+def test_a_file_being_written_is_listed_as_running_and_a_broken_one_never_breaks_the_listing(
+    server: ServerProcess,
+) -> None:
+    server.runs_dir.mkdir(parents=True, exist_ok=True)
+    locked_id, broken_id = "29991231T000000-000-lock", "29991231T000000-000-junk"
+    (server.runs_dir / f"{broken_id}.h5").write_bytes(b"this is not an HDF5 file")
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import h5py, sys, time\n"
+            f"f = h5py.File({str(server.runs_dir / (locked_id + '.h5'))!r}, 'w')\n"
+            "f.attrs['status'] = 'running'\nf.flush()\nprint('open', flush=True)\nsys.stdin.read()\n",
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "open"
+        response = server.get("/api/runs")
+        assert response.status_code == 200
+        listing = {r["run_id"]: r for r in response.json()}
+        assert listing[locked_id]["status"] == "running"
+        assert listing[broken_id]["status"] == "unreadable"
+        assert next(iter(listing)) in (locked_id, broken_id)  # newest first: the 2999 ids lead
+        assert server.get(f"/api/runs/{locked_id}").json()["status"] == "running"
+        assert server.get(f"/api/runs/{locked_id}/file").status_code == 409
+        assert server.get(f"/api/runs/{locked_id}/data").status_code == 409
+        assert server.get(f"/api/runs/{broken_id}/data").status_code in (409, 422)
+    finally:
+        assert holder.stdin is not None
+        holder.stdin.close()
+        holder.wait(30)
+        for run_id in (locked_id, broken_id):
+            (server.runs_dir / f"{run_id}.h5").unlink()

@@ -6,12 +6,13 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import h5py
 import pytest
-from server_fixtures import REPO_ROOT, free_port, running_server, serve_command, start_server
+from server_fixtures import REPO_ROOT, TEST_RATE_HZ, free_port, running_server, serve_command, start_server
 
 from server.auth import is_loopback_host
 
@@ -116,3 +117,29 @@ def test_signal_stops_the_rig_closes_the_run_and_ends_the_processes(tmp_path: Pa
         time.sleep(0.1)
     else:
         pytest.fail(f"controller process {controller_pid} still exists after the server ended")
+
+
+def test_serve_on_the_serial_backend_through_the_daq_emulator(tmp_path: Path) -> None:
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "rig.cli", "emulate", "--rate", str(TEST_RATE_HZ)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=REPO_ROOT,
+    )
+    try:
+        assert emulator.stdout is not None
+        pty_path = emulator.stdout.readline().strip()
+        assert pty_path.startswith("/dev/"), pty_path
+        with running_server(tmp_path, "--backend", "serial", "--device", pty_path, viser=False) as server:
+            status = server.status()
+            assert status["backend"] == "serial"
+            run_id = server.post("/api/maneuvers", json={"reference": 0.03, "duration": 1.0}).json()["run_id"]
+            server.wait_state("idle")
+            entry = server.wait_run_listed(run_id, ("completed",))
+            assert entry["backend"] == "serial"
+            link = server.status()["link"]
+            assert link["frames_rx"] > 0.9 * TEST_RATE_HZ and link["crc_errors"] == 0
+    finally:
+        emulator.terminate()
+        emulator.wait(30)
