@@ -141,7 +141,8 @@ def test_destabilising_gain_trips_a_limit_at_zero_volts_within_braking_distance(
     assert np.max(reached) < 0.407  # and never reached the end of the track
 
 
-def test_sigint_stops_the_run_and_still_writes_json_and_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_run_and_still_writes_json_and_file(tmp_path: Path, signum: int) -> None:
     proc = subprocess.Popen(
         rig("run", "--duration", "30", "--json", "--out", str(tmp_path), *LENIENT),
         cwd=REPO,
@@ -155,14 +156,26 @@ def test_sigint_stops_the_run_and_still_writes_json_and_file(tmp_path: Path) -> 
         if files and files[0].stat().st_size > 100_000:
             break
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
     result = json.loads(stdout)
-    assert result["status"] == "stopped" and "SIGINT" in result["fault_reason"]
+    assert result["status"] == "stopped" and signal.Signals(signum).name in result["fault_reason"]
     with h5py.File(result["file"], "r") as h5:
         assert h5.attrs["status"] == "stopped"
         assert h5["time"].shape[0] > 0
+
+
+def test_a_sequence_of_steps_is_followed(tmp_path: Path) -> None:
+    out = run_rig("run", "--sequence", "0.05:0.6,0:0.6", "--json", "--out", str(tmp_path), *LENIENT)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    with h5py.File(result["file"], "r") as h5:
+        t, ref = h5["time"][()], h5["reference"][()]
+        assert json.loads(h5.attrs["maneuver"])["kind"] == "sequence"
+    np.testing.assert_array_equal(ref[t < 0.6], 0.05)
+    np.testing.assert_array_equal(ref[t >= 0.6], 0.0)
+    assert t[-1] >= 1.2 - 2e-3
 
 
 @pytest.mark.parametrize(
