@@ -17,6 +17,15 @@ from server_fixtures import REPO_ROOT, TEST_RATE_HZ, free_port, running_server, 
 from server.auth import is_loopback_host
 
 
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (an exited orphan may wait for its reaper)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
 def _serve_fails(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     run_env = {k: v for k, v in os.environ.items() if k != "RIG_TOKEN"}
     run_env.update(env or {})
@@ -110,9 +119,7 @@ def test_signal_stops_the_rig_closes_the_run_and_ends_the_processes(tmp_path: Pa
         assert h5.attrs["end_time"]
     # The controller process is gone (reaped by the server); wait briefly for the kernel to drop it.
     for _ in range(50):
-        try:
-            os.kill(controller_pid, 0)
-        except ProcessLookupError:
+        if not _alive(controller_pid):
             break
         time.sleep(0.1)
     else:
@@ -143,3 +150,20 @@ def test_serve_on_the_serial_backend_through_the_daq_emulator(tmp_path: Path) ->
     finally:
         emulator.terminate()
         emulator.wait(30)
+
+
+def test_a_killed_server_leaves_the_controller_to_stop_the_rig_on_its_own(tmp_path: Path) -> None:
+    server = start_server(tmp_path, viser=False)
+    run_id = server.post("/api/maneuvers", json={"reference": 0.05, "duration": 60.0}).json()["run_id"]
+    server.wait_state("running")
+    controller_pid = server.status()["controller_pid"]
+    server.stop(signal.SIGKILL)
+    for _ in range(300):  # the controller sees its pipe close, stops the run and exits
+        if not _alive(controller_pid):
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(controller_pid, signal.SIGKILL)
+        pytest.fail("the controller process outlived the killed server")
+    with h5py.File(server.runs_dir / f"{run_id}.h5", "r") as h5:
+        assert h5.attrs["status"] == "stopped"
