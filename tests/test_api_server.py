@@ -20,6 +20,8 @@ import pytest
 import websockets
 from server_fixtures import RUN_WAIT_S, TEST_RATE_HZ, ServerProcess, start_server
 
+from server.docs_offline import swagger_ui_dir
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
@@ -213,7 +215,11 @@ def test_docs_and_page_load_nothing_from_outside(server: ServerProcess) -> None:
     docs = server.get("/docs")
     assert docs.status_code == 200
     assert "http://" not in docs.text and "https://" not in docs.text
-    assert server.get("/vendor/swagger-ui/swagger-ui-bundle.js").status_code == 200
+    if swagger_ui_dir() is not None:
+        assert "/vendor/swagger-ui/swagger-ui-bundle.js" in docs.text
+        assert server.get("/vendor/swagger-ui/swagger-ui-bundle.js").status_code == 200
+    else:  # without the swagger-ui package: the plain offline list of operations
+        assert "/api/maneuvers" in docs.text
     spec = server.get("/openapi.json").json()
     reference = spec["components"]["schemas"]["ManeuverRequest"]["properties"]["reference"]
     assert reference["maximum"] == 0.3 and reference["minimum"] == -0.3

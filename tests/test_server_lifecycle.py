@@ -47,6 +47,7 @@ def test_non_loopback_host_without_token_refuses_to_start(tmp_path: Path) -> Non
         (("--backend", "serial"), ("--device",)),
         (("--port", "70000"), ("--port", "65535")),
         (("--rate", "-5"), ("--rate",)),
+        (("--backend", "serial", "--device", "/dev/nonexistent-daq", "--no-viser"), ("/dev/nonexistent-daq",)),
     ],
 )
 def test_bad_options_are_one_line_errors(tmp_path: Path, args: tuple[str, ...], words: tuple[str, ...]) -> None:

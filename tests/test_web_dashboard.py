@@ -17,6 +17,8 @@ from urllib.parse import urlparse
 import pytest
 from server_fixtures import REPO_ROOT, ServerProcess, start_server
 
+from server.docs_offline import swagger_ui_dir
+
 pytestmark = pytest.mark.browser
 
 CHROMIUM = "/usr/lib/chromium/chromium"
@@ -180,9 +182,12 @@ def test_api_docs_page_loads_offline(server: ServerProcess) -> None:
             page.on("request", lambda r: requests.append(r.url))
             page.on("pageerror", lambda e: page_errors.append(str(e)))
             page.goto(f"{server.url}/docs")
-            page.wait_for_selector(".opblock", timeout=WAIT_MS)
-            assert page.locator(".opblock").count() >= 8
-            assert "/api/maneuvers" in page.inner_text("#swagger-ui")
+            if swagger_ui_dir() is not None:
+                page.wait_for_selector(".opblock", timeout=WAIT_MS)
+                assert page.locator(".opblock").count() >= 8
+                assert "/api/maneuvers" in page.inner_text("#swagger-ui")
+            else:  # without the swagger-ui package: the plain offline list of operations
+                assert "/api/maneuvers" in page.inner_text("body")
         finally:
             browser.close()
     assert [u for u in requests if not _is_loopback_url(u)] == []
