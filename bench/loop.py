@@ -123,6 +123,7 @@ def sim_run(rate_hz: float, seconds: float, runs_dir: Path) -> dict[str, Any]:
         "ticks": outcome.loop["ticks"],
         "missed": outcome.loop["missed_periods"],
         "status": outcome.status,
+        "fault_reason": outcome.fault_reason,
         "realtime": outcome.loop.get("realtime"),
         "writer_cpu_s": outcome.writer["writer_cpu_s"],
         "file_bytes": outcome.writer["file_bytes"],
@@ -261,6 +262,7 @@ def loaded_case(
             "ticks": loop["ticks"],
             "missed": loop["missed_periods"],
             "status": str(h5.attrs["status"]),
+            "fault_reason": str(h5.attrs["fault_reason"]),
             "realtime": loop.get("realtime"),
             "writer_cpu_s": writer["writer_cpu_s"],
             "file_bytes": path.stat().st_size,
@@ -282,7 +284,8 @@ def row(name: str, r: dict[str, Any]) -> str:
         extra += (
             f"  writer {r['writer_cpu_s'] * per10 * 1e3:6.1f} ms CPU/10s  {r['file_bytes'] * per10 / 1e6:5.2f} MB/10s"
         )
-        extra += f"  [{r['status']}]"
+        reason = f": {r['fault_reason'][:70]}" if r.get("fault_reason") else ""
+        extra += f"  [{r['status']}{reason}]"
     return f"  {name:<16}{p50:8.1f}{p99:8.1f}{p999:9.1f}{lat.max():9.1f}{r['missed']:8d}{pct:8.3f}%{comp:>10}{extra}"
 
 
