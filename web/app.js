@@ -2,8 +2,9 @@
 // Charts are drawn by plotly.js, served from the installed Python plotly package (/vendor/plotly.min.js).
 "use strict";
 
-const LIVE_WINDOW_POINTS = 6000; // points kept per live trace
-const RENDER_PERIOD_MS = 50; // live plots are redrawn at most at 20 Hz
+const LIVE_WINDOW_POINTS = 3000; // points kept per live trace (15 s at the plotted rate)
+const LIVE_PLOT_STEP_S = 0.005; // at most one plotted point per 5 ms (200 Hz): redraws stay cheap
+const RENDER_PERIOD_MS = 100; // live plots are redrawn at most at 10 Hz
 const STATUS_PERIOD_MS = 1000;
 
 const state = {
@@ -12,6 +13,7 @@ const state = {
   runId: null,
   pending: { t: [], x_ac: [], x_pc: [], reference: [], voltage: [] },
   livePoints: 0,
+  lastPlottedT: -Infinity,
   socket: null,
 };
 
@@ -159,6 +161,8 @@ function setupPlots() {
 function clearLivePlots() {
   for (const key of Object.keys(state.pending)) state.pending[key] = [];
   state.livePoints = 0;
+  state.lastPlottedT = -Infinity;
+  document.body.dataset.livePoints = "0";
   Plotly.deleteTraces("position-plot", [0, 1, 2, 3, 4]);
   Plotly.addTraces("position-plot", [
     { x: [], y: [], name: "active cart x_ac", mode: "lines", line: { color: "#1f77b4" } },
@@ -192,10 +196,14 @@ function flushLive() {
 // --- live stream ------------------------------------------------------------------------------
 function handleLive(message) {
   if (message.type === "samples") {
-    const n = (message.t || []).length;
-    for (const key of Object.keys(state.pending)) {
-      const values = message[key] || new Array(n).fill(null);
-      for (let i = 0; i < n; i++) state.pending[key].push(values[i]);
+    const t = message.t || [];
+    for (let i = 0; i < t.length; i++) {
+      if (t[i] < state.lastPlottedT + LIVE_PLOT_STEP_S && t[i] >= state.lastPlottedT) continue;
+      state.lastPlottedT = t[i];
+      for (const key of Object.keys(state.pending)) {
+        const values = message[key];
+        state.pending[key].push(values ? values[i] : null);
+      }
     }
   } else if (message.type === "state") {
     if (message.run_id && message.run_id !== state.runId) {
@@ -234,9 +242,12 @@ async function startManeuver(event) {
   event.preventDefault();
   try {
     const answer = await api("POST", "/api/maneuvers", maneuverBody());
-    state.runId = answer.run_id;
-    $("live-run").textContent = `run ${answer.run_id}`;
-    clearLivePlots();
+    if (answer.run_id !== state.runId) {
+      // The live stream's "running" event may have come first and cleared the plots already.
+      state.runId = answer.run_id;
+      $("live-run").textContent = `run ${answer.run_id}`;
+      clearLivePlots();
+    }
     showMessage(`Started run ${answer.run_id}`);
     pollStatus();
     loadRuns();
