@@ -43,6 +43,9 @@ class ServeOptions:
     token: str | None = None
     rate_hz: float = 1000.0
     config: Config | None = None
+    max_miss_ms: float = 100.0
+    miss_budget: float = 0.2
+    host_watchdog_periods: int = 10
 
 
 def resolve_token(host: str, token: str | None) -> str | None:
@@ -71,6 +74,12 @@ def check_options(options: ServeOptions) -> None:
         raise RigInputError(f"--viser-port {options.viser_port} must differ from --port {options.port}")
     if not options.rate_hz > 0 or options.rate_hz > 10_000:
         raise RigInputError(f"--rate {options.rate_hz} Hz is not allowed: use 0 < rate <= 10000 Hz")
+    if not options.max_miss_ms > 0:
+        raise RigInputError(f"--max-miss-ms {options.max_miss_ms} is not allowed: use a time > 0 ms")
+    if not 0 < options.miss_budget <= 1:
+        raise RigInputError(f"--miss-budget {options.miss_budget} is not allowed: use a fraction in (0, 1]")
+    if options.host_watchdog_periods < 2:
+        raise RigInputError(f"--host-watchdog-periods {options.host_watchdog_periods} is not allowed: use >= 2")
     _check_port_free(options.host, options.port, "--port")
 
 
@@ -121,6 +130,8 @@ def serve(options: ServeOptions) -> int:
         runs_dir=runs_dir,
         config=options.config,
         rate_hz=options.rate_hz,
+        limits={"max_miss_s": options.max_miss_ms / 1000.0, "miss_budget_fraction": options.miss_budget},
+        host_watchdog_periods=options.host_watchdog_periods,
     )
     service = RigService(client, options.backend)
     service.start()

@@ -135,6 +135,11 @@ class ServerProcess:
         return int(self.process.returncode)
 
 
+#: No server test is about the deadline-miss budget or the host watchdog; this VM pauses processes for up
+#: to ~0.1 s, so the tests give both room that such a pause cannot fake a fault (defaults: 100 ms, 10 periods).
+STALL_TOLERANT = ("--max-miss-ms", "5000", "--miss-budget", "1.0", "--host-watchdog-periods", "50")
+
+
 def start_server(
     tmp_dir: Path, *extra: str, token: str | None = None, viser: bool = True, env: dict[str, str] | None = None
 ) -> ServerProcess:
@@ -142,7 +147,7 @@ def start_server(
     port = free_port()
     viser_port = free_port() if viser else None
     runs_dir = tmp_dir / "runs"
-    args = ["--port", str(port), "--runs", str(runs_dir), "--rate", str(TEST_RATE_HZ), *extra]
+    args = ["--port", str(port), "--runs", str(runs_dir), "--rate", str(TEST_RATE_HZ), *STALL_TOLERANT, *extra]
     args += ["--viser-port", str(viser_port)] if viser_port else ["--no-viser"]
     if token:
         args += ["--token", token]

@@ -94,7 +94,8 @@ def test_host_killed_output_is_0v_within_the_watchdog_time() -> None:
         host.kill()
         host.wait()
         time.sleep(1.0)  # let the device notice (no assertion on this time)
-        backend_check = SerialBackend(emu.path, rate_hz=RATE_HZ)  # a new host can connect again afterwards
+        # a new host can connect again afterwards
+        backend_check = SerialBackend(emu.path, rate_hz=RATE_HZ, host_watchdog_periods=50)
         backend_check.open()
         backend_check.close()
         summary = emu.stop()
@@ -108,7 +109,7 @@ def test_host_killed_output_is_0v_within_the_watchdog_time() -> None:
 
 def test_disconnect_at_logs_the_trip_and_exits_by_itself() -> None:
     with EmulatorProcess("--disconnect-at", "0.6", "--watchdog-ms", "150") as emu:
-        backend = SerialBackend(emu.path, rate_hz=RATE_HZ)
+        backend = SerialBackend(emu.path, rate_hz=RATE_HZ, host_watchdog_periods=50)
         backend.open()
         backend.arm()
         with pytest.raises(BackendFault, match="disconnected"):
@@ -127,7 +128,7 @@ def test_disconnect_at_logs_the_trip_and_exits_by_itself() -> None:
 
 def test_delay_makes_answers_late_and_stall_makes_a_sequence_gap() -> None:
     with EmulatorProcess("--delay-ms", "30", "--stall-at", "0.5", "--stall-ms", "60", "--watchdog-ms", "400") as emu:
-        backend = SerialBackend(emu.path, rate_hz=RATE_HZ)
+        backend = SerialBackend(emu.path, rate_hz=RATE_HZ, host_watchdog_periods=50)
         backend.open()
         backend.arm()
         for _ in range(120):

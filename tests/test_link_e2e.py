@@ -37,7 +37,8 @@ from rig.hal.serial import SerialBackend
 pytestmark = pytest.mark.slow
 
 RATE = "100"
-BUDGET = ("--max-miss-ms", "5000", "--miss-budget", "0.9")
+#: Not about the budgets: loose enough that a pause of this VM (up to ~0.1 s seen) cannot fake a fault.
+BUDGET = ("--max-miss-ms", "5000", "--miss-budget", "0.9", "--host-watchdog-periods", "50")
 MANEUVER = ("--reference", "0.1", "--duration", "4", "--rate", RATE, "--seed", "0", *BUDGET)
 #: The trajectory comparison at 50 Hz: 10 periods are 200 ms, the most margin against a stall of the machine.
 MATCH_MANEUVER = ("--reference", "0.1", "--duration", "4", "--rate", "50", "--seed", "0", *BUDGET)

@@ -29,6 +29,10 @@ from rig.sim.plant import SimSettings
 
 RATE_HZ = 100.0
 SLOW_WATCHDOG = ("--watchdog-ms", "400")
+#: This VM pauses processes for up to ~0.1 s (measured: a pure spin loop saw 31 ms gaps idle, 93 ms in a
+#: 1 kHz sleep loop). Tests that are not about the host watchdog give it 0.5 s so a pause cannot fake a fault;
+#: test_host_watchdog_no_sample_for_10_periods keeps the default 10 periods.
+STALL_TOLERANT = {"host_watchdog_periods": 50}
 
 
 @pytest.fixture
@@ -44,7 +48,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def test_open_arm_and_every_answer_applied_at_the_next_tick(emulator: EmulatorProcess) -> None:
-    backend = SerialBackend(emulator.path, rate_hz=RATE_HZ)
+    backend = SerialBackend(emulator.path, rate_hz=RATE_HZ, **STALL_TOLERANT)
     info = backend.open()
     assert info.firmware == "cartrig-emu" and info.protocol_version == p.PROTOCOL_VERSION
     assert info.rate_hz == RATE_HZ and info.voltage_range == (-6.0, 6.0)
@@ -94,7 +98,7 @@ def test_lockstep_link_reproduces_the_simulator_backend() -> None:
 
     sim = run(SimBackend(PlantParams(), SimSettings(), rate_hz=RATE_HZ, paced=False, seed=3))
     with EmulatorProcess("--lockstep", "--seed", "3", *SLOW_WATCHDOG) as emu:
-        serial = run(SerialBackend(emu.path, rate_hz=RATE_HZ))
+        serial = run(SerialBackend(emu.path, rate_hz=RATE_HZ, **STALL_TOLERANT))
         summary = emu.stop()
     assert summary["counters"]["missed_answers"] == 0
     assert max(abs(c[0]) for c in sim) > 1000  # the carts moved
@@ -120,7 +124,7 @@ def test_emulator_plant_options_reach_its_plant() -> None:
     sim = run(SimBackend(plant, SimSettings().without_friction(), rate_hz=RATE_HZ, seed=0))
     default = run(SimBackend(PlantParams(), SimSettings(), rate_hz=RATE_HZ, seed=0))
     with EmulatorProcess("--lockstep", "--ks", "300", "--friction", "off", *SLOW_WATCHDOG) as emu:
-        serial = run(SerialBackend(emu.path, rate_hz=RATE_HZ))
+        serial = run(SerialBackend(emu.path, rate_hz=RATE_HZ, **STALL_TOLERANT))
     assert serial == sim
     assert serial != default
 
@@ -147,11 +151,11 @@ def test_regular_file_and_directory_are_not_serial_ports(tmp_path: Path) -> None
 
 
 def test_busy_port(emulator: EmulatorProcess) -> None:
-    first = SerialBackend(emulator.path, rate_hz=RATE_HZ)
+    first = SerialBackend(emulator.path, rate_hz=RATE_HZ, **STALL_TOLERANT)
     first.open()
     try:
         with pytest.raises(BackendError) as err:
-            SerialBackend(emulator.path, rate_hz=RATE_HZ).open()
+            SerialBackend(emulator.path, rate_hz=RATE_HZ, **STALL_TOLERANT).open()
         assert emulator.path in _one_line(err.value) and "busy" in str(err.value)
     finally:
         first.close()
@@ -247,7 +251,7 @@ def test_disconnect_is_a_fault_and_open_reconnects_in_the_same_process(tmp_path:
     link = tmp_path / "daq"  # a stable name, as /dev/serial/by-id/... is for a real DAQ
     with EmulatorProcess("--disconnect-at", "0.5", *SLOW_WATCHDOG) as first:
         link.symlink_to(first.path)
-        backend = SerialBackend(str(link), rate_hz=RATE_HZ)
+        backend = SerialBackend(str(link), rate_hz=RATE_HZ, **STALL_TOLERANT)
         backend.open()
         backend.arm()
         n, fault = _answer_until_fault(backend, 1000)
@@ -286,7 +290,7 @@ def test_host_watchdog_no_sample_for_10_periods() -> None:
 
 def test_device_watchdog_trips_latches_and_rearms() -> None:
     with EmulatorProcess("--watchdog-ms", "200") as emu:
-        backend = SerialBackend(emu.path, rate_hz=RATE_HZ)
+        backend = SerialBackend(emu.path, rate_hz=RATE_HZ, **STALL_TOLERANT)
         backend.open()
         assert backend.watchdog_ms == 200  # the device's own setting is kept and reported
         backend.arm()
@@ -312,7 +316,7 @@ def test_device_watchdog_trips_latches_and_rearms() -> None:
 
 def test_counters_match_injected_faults_and_no_corrupted_frame_is_used() -> None:
     with EmulatorProcess("--drop", "0.05", "--corrupt", "0.05", "--seed", "5", *SLOW_WATCHDOG) as emu:
-        backend = SerialBackend(emu.path, rate_hz=RATE_HZ)
+        backend = SerialBackend(emu.path, rate_hz=RATE_HZ, **STALL_TOLERANT)
         backend.open()
         backend.arm()
         counts = []

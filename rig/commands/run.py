@@ -45,6 +45,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--watchdog-ms", type=float, default=50.0, metavar="MS", help="device watchdog to configure, ms (default 50)"
     )
+    p.add_argument(
+        "--host-watchdog-periods",
+        type=int,
+        default=10,
+        metavar="N",
+        help="serial backend: fault after N sample periods without a valid sample (default 10)",
+    )
     add_maneuver_arguments(p)
     p.add_argument(
         "--sequence",
@@ -138,6 +145,8 @@ def _run(args: argparse.Namespace) -> int:
         raise RigInputError("--backend serial needs --device PATH (the DAQ's serial port, e.g. /dev/ttyACM0)")
     if not (math.isfinite(args.watchdog_ms) and args.watchdog_ms > 0):
         raise RigInputError(f"--watchdog-ms must be > 0 ms, got {args.watchdog_ms}")
+    if args.host_watchdog_periods < 2:
+        raise RigInputError(f"--host-watchdog-periods must be >= 2 periods, got {args.host_watchdog_periods}")
     runs_dir = Path(args.out or DEFAULT_RUNS_DIR)
     sim_settings = sim_settings_from_args(args)
     plant_config = replace(config, plant=sim_plant_from_args(args, config))
@@ -156,6 +165,7 @@ def _run(args: argparse.Namespace) -> int:
         sim_plant=plant_config.plant,
         baud=args.baud,
         watchdog_ms=args.watchdog_ms,
+        host_watchdog_periods=args.host_watchdog_periods,
     )
     base_attrs = {
         "backend": args.backend,

@@ -29,6 +29,24 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--token", default=None, help="bearer token required to change anything (default: $RIG_TOKEN)")
     p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default: 1000)")
     p.add_argument("--config", default=None, help="TOML file of plant/design/uncertainty overrides")
+    p.add_argument(
+        "--max-miss-ms",
+        type=float,
+        default=100.0,
+        help="deadline-miss budget: one overrun longer than this trips, ms (default 100)",
+    )
+    p.add_argument(
+        "--miss-budget",
+        type=float,
+        default=0.2,
+        help="deadline-miss budget: fraction of the last second's periods that may be missed (default 0.2)",
+    )
+    p.add_argument(
+        "--host-watchdog-periods",
+        type=int,
+        default=10,
+        help="serial backend: fault after N periods without a valid sample (default 10)",
+    )
     p.set_defaults(func=_run)
 
 
@@ -46,5 +64,8 @@ def _run(args: argparse.Namespace) -> int:
         token=args.token,
         rate_hz=args.rate,
         config=load_config(args.config) if args.config else None,
+        max_miss_ms=args.max_miss_ms,
+        miss_budget=args.miss_budget,
+        host_watchdog_periods=args.host_watchdog_periods,
     )
     return serve(options)

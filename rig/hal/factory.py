@@ -23,6 +23,7 @@ def make_backend(
     sim_plant: PlantParams | None = None,
     baud: int = 2_000_000,
     watchdog_ms: float | None = None,
+    host_watchdog_periods: int = 10,
 ) -> Backend:
     """A closed backend of ``kind`` (call ``open()`` next).
 
@@ -38,6 +39,7 @@ def make_backend(
         sim_plant: the simulated plant's constants, overriding ``config.plant`` (``sim``).
         baud: baud rate, bit/s (``serial``).
         watchdog_ms: device watchdog to configure, ms (``serial``; None keeps the device's).
+        host_watchdog_periods: host watchdog, periods without a valid sample before a fault (``serial``).
     """
     name = (kind or "").strip().lower()
     if name == "sim":
@@ -51,5 +53,7 @@ def make_backend(
             )
         from rig.hal.serial import SerialBackend
 
-        return SerialBackend(device, baud=baud, rate_hz=rate_hz, watchdog_ms=watchdog_ms)
+        return SerialBackend(
+            device, baud=baud, rate_hz=rate_hz, watchdog_ms=watchdog_ms, host_watchdog_periods=host_watchdog_periods
+        )
     raise RigInputError(f"unknown backend {kind!r}; allowed: {', '.join(BACKEND_KINDS)}")

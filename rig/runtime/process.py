@@ -211,6 +211,7 @@ def _controller_main(cmd: Connection, out: Connection, settings: dict[str, Any])
             settings["seed"],
             settings["paced"],
             settings["sim_settings"],
+            host_watchdog_periods=settings.get("host_watchdog_periods", 10),
         )
         if backend.state is BackendState.CLOSED:
             backend.open()
@@ -316,6 +317,7 @@ class ControllerClient:
         limits: :class:`rig.runtime.safety.SafetyLimits` field values that replace the built-in
             defaults for every run (e.g. ``{"travel_limit_m": 0.25, "max_miss_s": 0.05}``);
             a ``start`` body still overrides ``travel_limit``, ``speed_limit`` and the miss budget.
+        host_watchdog_periods: serial backend: periods without a valid sample before a fault.
     """
 
     def __init__(
@@ -330,6 +332,7 @@ class ControllerClient:
         paced: bool = True,
         sim_settings: Any = None,
         limits: Mapping[str, float] | None = None,
+        host_watchdog_periods: int = 10,
     ) -> None:
         from rig.runtime.safety import SafetyLimits
 
@@ -347,6 +350,7 @@ class ControllerClient:
             "paced": paced,
             "sim_settings": sim_settings,
             "limits": dict(limits or {}),
+            "host_watchdog_periods": int(host_watchdog_periods),
         }
         self._process: mp.process.BaseProcess | None = None
         self._cmd: Connection | None = None
