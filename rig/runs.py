@@ -34,9 +34,10 @@ DEFAULT_RUNS_DIR = Path("runs")
 LISTED_STATUSES = ("running", "completed", "stopped", "faulted", "interrupted", "unreadable")
 
 
-def _decode(value: Any) -> Any:
+def decode_attr(value: Any) -> Any:
+    """An HDF5 attribute as a JSON-ready value: JSON strings parsed, numpy values as Python ones."""
     if isinstance(value, bytes):
-        value = value.decode()
+        value = value.decode(errors="replace")
     if isinstance(value, str) and value[:1] in ("{", "["):
         try:
             return json.loads(value)
@@ -115,7 +116,7 @@ def run_info(path: str | Path) -> RunInfo:
         return info
     try:
         with h5py.File(p, "r") as h5:
-            attrs = {k: _decode(v) for k, v in h5.attrs.items()}
+            attrs = {k: decode_attr(v) for k, v in h5.attrs.items()}
             if "time" in h5:
                 t = h5["time"]
                 info.samples = int(t.shape[0])
@@ -196,7 +197,7 @@ def open_run(path: str | Path) -> RunData:
         raise RigInputError(f"run {p.stem} is still being written; try again when it has ended")
     try:
         with h5py.File(p, "r") as h5:
-            attrs = {k: _decode(v) for k, v in h5.attrs.items()}
+            attrs = {k: decode_attr(v) for k, v in h5.attrs.items()}
             data = {name: ds[()] for name, ds in h5.items() if isinstance(ds, h5py.Dataset)}
             link = {k: int(v) for k, v in h5["link"].attrs.items()} if "link" in h5 else {}
     except OSError as exc:

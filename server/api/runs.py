@@ -6,7 +6,6 @@ a second open fail); its data and file are answered 409 until it has ended.
 
 from __future__ import annotations
 
-import json
 import re
 import threading
 from pathlib import Path
@@ -58,27 +57,12 @@ def _listed_attrs(info: rig_runs.RunInfo) -> dict[str, Any]:
         with h5py.File(info.path, "r") as h5:
             for name in LISTED_ATTRS:
                 if name in h5.attrs:
-                    out[name] = _attr_json(h5.attrs[name])
+                    out[name] = rig_runs.decode_attr(h5.attrs[name])
     except (OSError, ValueError):
         return {}
     with _attr_cache_lock:
         _attr_cache[key] = out
     return out
-
-
-def _attr_json(value: Any) -> Any:
-    if isinstance(value, bytes):
-        value = value.decode(errors="replace")
-    if isinstance(value, str) and value[:1] in ("{", "["):
-        try:
-            return json.loads(value)
-        except json.JSONDecodeError:
-            return value
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _summary(info: rig_runs.RunInfo) -> dict[str, Any]:
