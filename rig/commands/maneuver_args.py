@@ -11,11 +11,14 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
-from rig.control.stack import ControllerSpec
 from rig.errors import RigInputError
 from rig.params import Config, PlantParams, load_config
-from rig.sim.plant import SimSettings
+
+if TYPE_CHECKING:  # the heavy modules (numba kernels) load only when a command runs, not for `rig --help`
+    from rig.control.stack import ControllerSpec
+    from rig.sim.plant import SimSettings
 
 DEFAULT_REFERENCE_M = 0.1
 DEFAULT_DURATION_S = 8.0
@@ -98,6 +101,8 @@ def _gain_choice(text: str) -> str:
 
 def controller_spec_from_args(args: argparse.Namespace) -> ControllerSpec:
     """The :class:`ControllerSpec` of the parsed options (``--gain --smc/--no-smc --xi --smc-band --rate``)."""
+    from rig.control.stack import ControllerSpec
+
     rate = float(args.rate)
     if not (math.isfinite(rate) and rate > 0):
         raise RigInputError(f"--rate must be > 0 Hz, got {args.rate}")
@@ -121,6 +126,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 def sim_settings_from_args(args: argparse.Namespace) -> SimSettings:
     """The simulator's settings from ``--ideal`` and ``--friction``."""
+    from rig.sim.plant import SimSettings
+
     if getattr(args, "ideal", False):
         return SimSettings.ideal()
     settings = SimSettings()
