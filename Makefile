@@ -22,8 +22,13 @@ system-deps:
 		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq chromium hdf5-tools >/dev/null; \
 	fi
 
+# On a VM the OS pauses processes for up to ~0.1 s, which trips the default deadline-miss budget at 1 kHz
+# (README, "Timing on a virtual machine"); the simulated rig is served with wider budgets. Override with
+# `make serve SERVE_ARGS=...`; a real rig keeps the defaults unless you choose otherwise.
+SERVE_ARGS ?= --max-miss-ms 1000 --miss-budget 0.5
+
 serve: setup
-	$(VENV)/bin/rig serve
+	$(VENV)/bin/rig serve $(SERVE_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check .
