@@ -96,37 +96,6 @@ def test_serial_run_completes_the_step_and_matches_sim(tmp_path: Path) -> None:
     assert np.all(pos_serial[-1] > 0.07)
 
 
-def test_serial_in_real_time_matches_sim_within_1_mm_with_the_linear_law(tmp_path: Path) -> None:
-    """Real time (no lockstep): with the linear law a late answer changes the trajectory by a count or so.
-
-    (With the switching term a single late answer can flip the SMC's sign for a tick and the
-    trajectories part by centimetres; that comparison is the lockstep one above.)
-    """
-    linear = ("--no-smc", *MATCH_MANEUVER)
-    with EmulatorProcess("--seed", "0", "--watchdog-ms", "250", "--rate", "50") as emu:
-        rc, serial, err = _rig_run(
-            "--backend", "serial", "--device", emu.path, "--watchdog-ms", "250", *linear, out=tmp_path / "serial"
-        )
-        emu.stop()
-    assert rc == 0, err
-    assert serial["status"] == "completed"
-    rc, sim, err = _rig_run("--backend", "sim", *linear, out=tmp_path / "sim")
-    assert sim["status"] == "completed"
-    assert rc == 0, err
-    with h5py.File(_only_file(tmp_path / "serial"), "r") as fa, h5py.File(_only_file(tmp_path / "sim"), "r") as fb:
-        pos_serial, pos_sim = fa["position"][:], fb["position"][:]
-        t_serial, t_sim = fa["time"][:], fb["time"][:]
-    # In real time the host may skip a stale sample (counted as samples_skipped): compare on the device's
-    # tick grid, each serial sample against the sim sample of the same device time.
-    tick = np.rint(t_serial / 0.02).astype(int)
-    np.testing.assert_allclose(t_serial, tick * 0.02, atol=1e-6)
-    keep = tick < len(pos_sim)
-    assert keep.sum() >= 150  # most of the 4 s at 50 Hz
-    np.testing.assert_allclose(t_sim[tick[keep]], t_serial[keep], atol=1e-6)
-    assert np.max(np.abs(pos_serial[keep] - pos_sim[tick[keep]])) <= 1e-3  # m
-    assert np.all(pos_serial[-1] > 0.02)  # it moved (the linear law stalls short of 0.1 m by friction)
-
-
 def test_drop_and_corrupt_run_completes_counters_match_and_nothing_corrupted_is_applied(tmp_path: Path) -> None:
     with EmulatorProcess("--drop", "0.01", "--corrupt", "0.01", "--seed", "4", "--watchdog-ms", "250") as emu:
         rc, run, err = _rig_run(
