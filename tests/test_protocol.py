@@ -209,3 +209,15 @@ def test_after_garbage_the_next_valid_frame_is_decoded(garbage: bytes, frame: p.
     out = dec.feed(_wire(frame))
     assert len(out) == 1
     assert _wire(out[0]) == _wire(frame)
+
+
+def test_decoder_marks_say_which_errors_came_before_each_frame() -> None:
+    """The serial backend uses the marks to leave stale frames before a session's INFO out of its counters."""
+    good = p.encode_frame(p.Heartbeat(), 1)
+    bad = bytearray(p.encode_frame(p.Heartbeat(), 2))
+    bad[3] ^= 0xFF  # the CRC no longer matches
+    decoder = p.FrameDecoder()
+    frames = decoder.feed(bytes(bad) + good + bytes(bad) + bytes(bad) + good)
+    assert [f.seq for f in frames] == [1, 1]
+    assert decoder.marks == [(1, 1, 0), (2, 3, 0)]
+    assert decoder.crc_errors == 3

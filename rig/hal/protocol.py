@@ -382,6 +382,8 @@ class FrameDecoder:
         self.frames = 0
         self.crc_errors = 0
         self.cobs_errors = 0
+        #: For each frame of the last :meth:`feed`: (frames, crc_errors, cobs_errors) counted up to it.
+        self.marks: list[tuple[int, int, int]] = []
 
     @property
     def overflows(self) -> int:
@@ -391,10 +393,13 @@ class FrameDecoder:
     def feed(self, data: bytes) -> list[Frame]:
         """The valid frames completed by ``data``, in order."""
         out: list[Frame] = []
+        marks: list[tuple[int, int, int]] = []
         for chunk in self.splitter.feed(data):
             frame = self.decode_chunk(chunk)
             if frame is not None:
                 out.append(frame)
+                marks.append((self.frames, self.crc_errors, self.cobs_errors))
+        self.marks = marks
         return out
 
     def decode_chunk(self, chunk: bytes) -> Frame | None:

@@ -127,6 +127,9 @@ class SerialBackend:
     def _reset_counters(self) -> None:
         """Counters start again at arm(): what counters() reports is the armed run's."""
         self._decoder = p.FrameDecoder()
+        #: Decoder counts (frames, CRC, COBS errors) of the frames before the session's first INFO:
+        #: stale frames of the previous stream, not counted as this session's.
+        self._decoder_base = (0, 0, 0)
         self._counters = LinkCounters()
         self._skipped = 0
         self._device_faults = 0
@@ -306,9 +309,10 @@ class SerialBackend:
     def counters(self) -> LinkCounters:
         """The link counters since the last :meth:`arm` (or :meth:`open`) (``docs/protocol.md`` section 7)."""
         c = self._counters
-        c.frames_rx = self._decoder.frames
-        c.crc_errors = self._decoder.crc_errors
-        c.cobs_errors = self._decoder.cobs_errors
+        base_frames, base_crc, base_cobs = self._decoder_base
+        c.frames_rx = self._decoder.frames - base_frames
+        c.crc_errors = self._decoder.crc_errors - base_crc
+        c.cobs_errors = self._decoder.cobs_errors - base_cobs
         c.extra = {
             "buffer_overflows": self._decoder.overflows,
             "samples_skipped": self._skipped,
@@ -381,7 +385,9 @@ class SerialBackend:
             if now >= next_try:
                 sent.add(self._send(p.Configure(self.rate_hz, self._requested_watchdog_ms)))
                 next_try = now + RETRY_INTERVAL_S
-            for frame in self._pump(min(deadline, next_try) - now, dispatch=False):
+            frames = self._pump(min(deadline, next_try) - now, dispatch=False)
+            marks = self._decoder.marks
+            for index, frame in enumerate(frames):
                 msg = frame.msg
                 if isinstance(msg, p.FaultMsg) and msg.code == p.FaultCode.BAD_CONFIG and frame.ack in sent:
                     raise BackendError(
@@ -389,6 +395,8 @@ class SerialBackend:
                         f"watchdog {self.watchdog_ms} ms (it allows rates up to {self._max_rate_hz} Hz)"
                     )
                 if isinstance(msg, p.Info) and frame.ack in sent:
+                    frames_before, crc_before, cobs_before = marks[index]
+                    self._decoder_base = (frames_before - 1, crc_before, cobs_before)  # the INFO counts
                     self._info = _device_info(msg, self.port)
                     self.watchdog_ms = int(msg.watchdog_ms)
                     self._last_sample_t = time.monotonic()
