@@ -123,7 +123,17 @@ def test_estop_mid_run_latches_and_only_reset_clears_it(backend: SimBackend, tmp
     ring_ticks: list[int] = []
     session.start(ControllerSpec(), Maneuver.step(0.1, 5.0), SafetyLimits(**LENIENT))
     assert session.loop is not None
-    session.loop.on_tick = lambda k: (ring_ticks.append(k), k == 300 and session.estop())  # type: ignore[func-returns-value]
+    estopped: list[int] = []
+
+    def on_tick(k: int) -> None:
+        ring_ticks.append(k)
+        # ">= 300", not "== 300": the hook is set after the loop started, and a pause of this VM can let
+        # the loop pass tick 300 before the hook is in place.
+        if k >= 300 and not estopped:
+            estopped.append(k)
+            session.estop()
+
+    session.loop.on_tick = on_tick
     outcome = session.wait(60.0)
     assert outcome is not None and outcome.status == "faulted"
     assert outcome.fault_reason.startswith("e-stop")
