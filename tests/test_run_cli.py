@@ -73,7 +73,9 @@ def test_sigkill_mid_run_leaves_a_readable_file_listed_as_interrupted(tmp_path: 
                 break
             time.sleep(0.1)
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-        time.sleep(5.0)
+        # ~5 s of control: this VM misses about 10 % of 1 kHz periods (the paced simulator does not skip
+        # time, so a missed period is control time not run), so give it 6 s of wall time.
+        time.sleep(6.0)
         assert proc.poll() is None  # still running: 20 s were asked for
         os.kill(proc.pid, signal.SIGKILL)
     finally:
