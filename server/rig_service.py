@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from server.live import LiveHub
+from server.periodic import run_every
 
 log = logging.getLogger(__name__)
 
@@ -204,18 +205,7 @@ class RigService:
             return LatestFrame(**self._latest.__dict__)
 
     def _pump_loop(self) -> None:
-        next_deadline = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                self._pump_once()
-            except Exception:  # keep pumping: a bad batch must not end the live stream
-                log.exception("live pump failed once")
-            next_deadline += self._pump_period_s
-            delay = next_deadline - time.monotonic()
-            if delay < 0:
-                next_deadline = time.monotonic()
-                delay = 0.0
-            self._stop.wait(delay)
+        run_every(self._pump_period_s, self._stop, self._pump_once, "live pump")
 
     def _pump_once(self) -> None:
         items = self.client.drain()

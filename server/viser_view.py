@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 
 import numpy as np
 import viser
@@ -29,6 +28,7 @@ from pydantic import ValidationError
 from rig.params import DEFAULT_TRAVEL_LIMIT_M, TRACK_TRAVEL_M
 from server.auth import TokenGuard
 from server.models import ManeuverRequest
+from server.periodic import run_every
 from server.rig_service import CommandRefused, LatestFrame, RigService
 
 log = logging.getLogger(__name__)
@@ -79,6 +79,7 @@ class ViserView:
         self.server = viser.ViserServer(host=host, port=port, label="cartrig", verbose=False)
         self.server.gui.configure_theme(show_share_button=False, control_width="medium")
         self.frames_pushed = 0
+        self._last_key: tuple[float, ...] | None = None
         self._stop = threading.Event()
         self._build_scene()
         self._build_gui()
@@ -155,25 +156,17 @@ class ViserView:
         self._label.text = text
 
     def _display_loop(self) -> None:
-        last_key: tuple[float, ...] | None = None
-        next_deadline = time.monotonic()
-        while not self._stop.is_set():
-            frame = self.service.latest()
-            key = (frame.t, frame.x_ac, frame.x_pc, frame.reference, frame.voltage, hash(frame.state))
-            if key != last_key and self.server.get_clients():
-                try:
-                    with self.server.atomic():
-                        self._apply(frame)
-                    self.frames_pushed += 1
-                    last_key = key
-                except Exception:  # a client leaving mid-frame must not end the display thread
-                    log.exception("viser frame failed")
-            next_deadline += self._period_s
-            delay = next_deadline - time.monotonic()
-            if delay < 0:
-                next_deadline = time.monotonic()
-                delay = 0.0
-            self._stop.wait(delay)
+        run_every(self._period_s, self._stop, self._push_frame, "viser frame")
+
+    def _push_frame(self) -> None:
+        """One frame, in one ``atomic()`` update, when something changed and a client is connected."""
+        frame = self.service.latest()
+        key = (frame.t, frame.x_ac, frame.x_pc, frame.reference, frame.voltage, hash(frame.state))
+        if key != self._last_key and self.server.get_clients():
+            with self.server.atomic():
+                self._apply(frame)
+            self.frames_pushed += 1
+            self._last_key = key
 
     # --- GUI ---------------------------------------------------------------------------------
     def _build_gui(self) -> None:
