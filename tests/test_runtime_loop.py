@@ -121,19 +121,17 @@ def test_destabilising_gain_trips_zero_volts_and_stays_within_braking_distance(
 def test_estop_mid_run_latches_and_only_reset_clears_it(backend: SimBackend, tmp_path: Path) -> None:
     session = RunSession(backend, Config(), tmp_path, rate_hz=1000.0)
     ring_ticks: list[int] = []
-    session.start(ControllerSpec(), Maneuver.step(0.1, 5.0), SafetyLimits(**LENIENT))
-    assert session.loop is not None
     estopped: list[int] = []
 
     def on_tick(k: int) -> None:
         ring_ticks.append(k)
-        # ">= 300", not "== 300": the hook is set after the loop started, and a pause of this VM can let
-        # the loop pass tick 300 before the hook is in place.
         if k >= 300 and not estopped:
             estopped.append(k)
             session.estop()
 
-    session.loop.on_tick = on_tick
+    # The hook goes in with start(): the loop reads it once when it begins, so setting it afterwards raced
+    # the loop thread (CI once saw a whole run complete with the hook never called).
+    session.start(ControllerSpec(), Maneuver.step(0.1, 5.0), SafetyLimits(**LENIENT), on_tick=on_tick)
     outcome = session.wait(60.0)
     assert outcome is not None and outcome.status == "faulted"
     assert outcome.fault_reason.startswith("e-stop")

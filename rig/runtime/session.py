@@ -179,8 +179,13 @@ class RunSession:
         limits: SafetyLimits | None = None,
         attrs: Mapping[str, Any] | None = None,
         on_finished: Callable[[RunOutcome], None] | None = None,
+        on_tick: Callable[[int], None] | None = None,
     ) -> str:
         """Start a run of ``maneuver`` with the controller ``spec`` (a ControllerSpec); returns its run id.
+
+        ``on_tick`` is handed to the :class:`ControlLoop` before its thread starts (a cheap, non-blocking
+        hook called with the tick count after each publish; for tests). Setting ``loop.on_tick`` after
+        ``start`` returns races the loop, which reads the hook once when it begins.
 
         Raises :class:`SessionBusy` while a run goes, :class:`SessionFaulted` while a fault
         is latched, and RigInputError / DesignNotCertifiedError for a bad request (nothing moved).
@@ -207,7 +212,14 @@ class RunSession:
             run_attrs.update(attrs or {})
             recorder = RunRecorder(self.runs_dir, run_attrs)
             loop = ControlLoop(
-                self.backend, stack, self.supervisor, maneuver, self.ring, rate_hz=self.rate_hz, spin_s=self.spin_s
+                self.backend,
+                stack,
+                self.supervisor,
+                maneuver,
+                self.ring,
+                rate_hz=self.rate_hz,
+                spin_s=self.spin_s,
+                on_tick=on_tick,
             )
             recorder.record_from(self.ring, self.flush_interval_s, realtime_priority=self.writer_priority)
             self.loop, self.recorder, self.run_id = loop, recorder, recorder.run_id
