@@ -22,8 +22,20 @@ from server.auth import TokenGuard
 from server.docs_offline import install_offline_docs
 from server.rig_service import RigService
 
+
+def find_web_dir() -> Path:
+    """The operator page's folder (index.html, app.js, style.css).
+
+    An installed wheel carries it inside the package as ``server/web``; a checkout (and its editable
+    install) serves the top-level ``web/`` beside ``server/``.
+    """
+    here = Path(__file__).resolve().parent
+    packaged = here / "web"
+    return packaged if (packaged / "index.html").is_file() else here.parent / "web"
+
+
 #: The operator page's static files (index.html, app.js, style.css).
-WEB_DIR: Path = Path(__file__).resolve().parent.parent / "web"
+WEB_DIR: Path = find_web_dir()
 
 
 def plotly_js_path() -> Path:
