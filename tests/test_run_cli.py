@@ -191,6 +191,9 @@ def test_a_sequence_of_steps_is_followed(tmp_path: Path) -> None:
         (["--sequence", "0.1"], "REF:DWELL"),
         (["--duration", "-1"], "duration"),
         (["--gain", "1,2,3"], "gain"),
+        # checked before the port is opened: the error names the gain, not the absent port
+        (["--backend", "serial", "--device", "/nonexistent/ttyACM9", "--gain", "1,2,3,nan"], "gain entry 4"),
+        (["--backend", "serial", "--device", "/nonexistent/ttyACM9", "--xi", "1,2"], "--xi must be"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_nothing_moves(tmp_path: Path, args: list[str], words: str) -> None:

@@ -148,6 +148,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.host_watchdog_periods < 2:
         raise RigInputError(f"--host-watchdog-periods must be >= 2 periods, got {args.host_watchdog_periods}")
     runs_dir = Path(args.out or DEFAULT_RUNS_DIR)
+    from rig.control.stack import build_stack
+
+    build_stack(spec, config)  # the gain, Xi and estimator are checked here (the design is cached for the run)
     sim_settings = sim_settings_from_args(args)
     plant_config = replace(config, plant=sim_plant_from_args(args, config))
 
