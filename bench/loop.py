@@ -8,8 +8,13 @@ For each rate (Hz), paced by the host clock:
 2. ``sim``: a full run (`RunSession`: SimBackend, ControlStack, supervisor, ring, HDF5 writer), in this process;
 3. under load (unless ``--no-load``; needs ``rig serve``): `rig serve --no-viser` runs the loop in its
    controller process; a load process sends 50 REST requests/s (GET /api/status) and keeps 3 WebSocket
-   clients on /api/live; a maneuver runs through POST /api/maneuvers; then a bare loop runs in a
-   separate process under the same load, as that case's baseline.
+   clients on /api/live; maneuvers run through POST /api/maneuvers; a bare loop runs in a separate
+   process under the same load, as that case's baseline.
+
+Each case is cut into ``--slices`` slices (default 3) and the bare loop and the run alternate slice by
+slice, so that both see the same spells of this VM's pauses (run one after the other, a noisy spell
+that hits only one of them decided the ratio). The figures are over all slices together. The runs get
+a miss budget wide enough never to trip: the benchmark measures the misses, it must not stop at them.
 
 Prints lateness p50/p99/p99.9/max, overruns (missed periods, % of periods), compute-time p99, and for
 the runs the writer thread's CPU and the file size per 10 s. Targets (issue 5): lateness p99 <= 2x the
@@ -44,6 +49,10 @@ from rig.runtime.loop import (  # noqa: E402
     DeadlineClock,
     realtime_scheduling,
 )
+
+#: The miss budget of the benchmark's runs: never trips (one overrun of 5 s, 100 % of the last second).
+WIDE_MAX_MISS_S = 5.0
+WIDE_BUDGET_FLAGS = ("--max-miss-ms", str(WIDE_MAX_MISS_S * 1e3), "--miss-budget", "1.0")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,7 +118,7 @@ def sim_run(rate_hz: float, seconds: float, runs_dir: Path) -> dict[str, Any]:
     try:
         session = RunSession(backend, config, runs_dir, rate_hz=rate_hz)
         # A generous miss budget: the benchmark measures misses, it must not stop at the first burst.
-        limits = SafetyLimits(max_miss_s=5.0, miss_budget_fraction=1.0)
+        limits = SafetyLimits(max_miss_s=WIDE_MAX_MISS_S, miss_budget_fraction=1.0)
         session.start(ControllerSpec(rate_hz=rate_hz), Maneuver.step(0.1, seconds), limits)
         outcome = session.wait()
     finally:
@@ -186,10 +195,12 @@ def load_generator(base_url: str, stop_file: str) -> None:
 
 
 def loaded_case(
-    rate_hz: float, seconds: float, runs_dir: Path
+    rate_hz: float, seconds: float, runs_dir: Path, slices: int = 1
 ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
-    """(run under load, bare loop under load, load counters) with `rig serve` in a subprocess."""
-    import h5py
+    """(runs under load, bare loops under load, load counters) with `rig serve` in a subprocess.
+
+    ``slices`` maneuvers of ``seconds / slices`` each alternate with bare loops of the same length.
+    """
 
     port = _free_port()
     base = f"http://127.0.0.1:{port}"
@@ -206,6 +217,7 @@ def loaded_case(
             str(runs_dir),
             "--rate",
             str(rate_hz),
+            *WIDE_BUDGET_FLAGS,
         ],
         cwd=REPO,
         stdout=subprocess.DEVNULL,
@@ -232,16 +244,21 @@ def loaded_case(
             text=True,
         )
         time.sleep(2.0)  # the load settles
-        run_id = _http("POST", base + "/api/maneuvers", {"reference": 0.1, "duration": seconds})["run_id"]
-        time.sleep(seconds)
-        while _http("GET", base + "/api/status").get("state") == "running":
-            time.sleep(0.5)
+        t_load = time.monotonic()
+        slice_s = seconds / slices
+        run_ids: list[str] = []
+        bares: list[dict[str, Any]] = []
+        for _ in range(slices):
+            bares.append(bare_loop_in_process(rate_hz, slice_s))
+            run_ids.append(_http("POST", base + "/api/maneuvers", {"reference": 0.1, "duration": slice_s})["run_id"])
+            time.sleep(slice_s)
+            while _http("GET", base + "/api/status").get("state") == "running":
+                time.sleep(0.2)
         time.sleep(1.0)  # the file is closed after the loop ends
-        bare = bare_loop_in_process(rate_hz, seconds)
         Path(stop_file).touch()
         out, _ = load.communicate(timeout=30)
         counters = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
-        counters["seconds"] = seconds + 3.0 + seconds
+        counters["seconds"] = time.monotonic() - t_load
     finally:
         Path(stop_file).touch()
         if load is not None and load.poll() is None:
@@ -252,11 +269,18 @@ def loaded_case(
         except subprocess.TimeoutExpired:
             server.kill()
             server.wait()
-    path = next(runs_dir.glob(f"{run_id}*.h5"))
+    runs = [_read_run(next(runs_dir.glob(f"{run_id}*.h5")), slice_s) for run_id in run_ids]
+    return merge(runs), merge(bares), counters
+
+
+def _read_run(path: Path, seconds: float) -> dict[str, Any]:
+    """A served run's figures, read back from its file."""
+    import h5py
+
     with h5py.File(path, "r") as h5:
         loop = json.loads(h5.attrs["loop"])
         writer = json.loads(h5.attrs["writer"])
-        run = {
+        return {
             "lateness": h5["lateness"][()],
             "compute": h5["compute_time"][()],
             "ticks": loop["ticks"],
@@ -268,7 +292,24 @@ def loaded_case(
             "file_bytes": path.stat().st_size,
             "duration_s": seconds,
         }
-    return run, bare, counters
+
+
+def merge(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One case's figures from its slices: samples concatenated, counts and durations summed."""
+    first = parts[0]
+    merged = dict(first)
+    merged["lateness"] = np.concatenate([p["lateness"] for p in parts])
+    if first.get("compute") is not None:
+        merged["compute"] = np.concatenate([p["compute"] for p in parts])
+    for key in ("ticks", "missed", "writer_cpu_s", "file_bytes", "duration_s"):
+        if key in first:
+            merged[key] = sum(p[key] for p in parts)
+    merged["realtime"] = all(p.get("realtime") for p in parts)
+    if "status" in first:
+        statuses = sorted({p["status"] for p in parts})
+        merged["status"] = "/".join(statuses)
+        merged["fault_reason"] = next((p["fault_reason"] for p in parts if p.get("fault_reason")), "")
+    return merged
 
 
 # ---------------------------------------------------------------------------------------------
@@ -296,7 +337,8 @@ def verdict(rate: float, bare: dict[str, Any], run: dict[str, Any], loaded: bool
     periods = run["ticks"] + run["missed"]
     over = run["missed"] / max(periods, 1)
     checks = [
-        f"p99 {r99 * 1e6:.0f} us vs 2x bare {2 * b99 * 1e6:.0f} us: {'ok' if r99 <= 2 * b99 else 'MISSED'}",
+        f"p99 {r99 * 1e6:.0f} us = {r99 / b99:.2f}x bare's {b99 * 1e6:.0f} us (<= 2x): "
+        f"{'ok' if r99 <= 2 * b99 else 'MISSED'}",
         f"p99 < 200 us: {'ok' if r99 < 200e-6 else 'MISSED'}",
         f"compute p99 {c99 * 1e6:.0f} us < 100 us: {'ok' if c99 < 100e-6 else 'MISSED'}",
     ]
@@ -316,25 +358,32 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="length of each case, s (default 30)")
     ap.add_argument("--rates", default="1000,500", help="loop rates, Hz (default 1000,500)")
     ap.add_argument("--no-load", action="store_true", help="skip the cases under server load")
+    ap.add_argument("--slices", type=int, default=3, help="bare/run slices per case, alternating (default 3)")
     ap.add_argument("--load-generator", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--stop-file", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.load_generator:
         load_generator(args.load_generator, args.stop_file)
         return 0
+    if args.slices < 1:
+        ap.error(f"--slices must be >= 1, got {args.slices}")
     rates = [float(r) for r in args.rates.split(",")]
     have_serve = (REPO / "server" / "serving.py").exists()
     print(
         f"bench/loop.py: {args.seconds:g} s per case, host-paced, spin {DEFAULT_SPIN_S * 1e6:.0f} us, "
-        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
+        f"{args.slices} alternating slices, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}"
     )
     with tempfile.TemporaryDirectory(prefix="rig-bench-") as tmp:
         for rate in rates:
             print(f"\n== {rate:g} Hz (period {1e6 / rate:.0f} us)")
             print(HEADER)
-            bare = bare_loop(rate, args.seconds)
+            slice_s = args.seconds / args.slices
+            bares, sims = [], []
+            for _ in range(args.slices):
+                bares.append(bare_loop(rate, slice_s))
+                sims.append(sim_run(rate, slice_s, Path(tmp)))
+            bare, sim = merge(bares), merge(sims)
             print(row("bare idle", bare), flush=True)
-            sim = sim_run(rate, args.seconds, Path(tmp))
             print(row("sim idle", sim), flush=True)
             print(verdict(rate, bare, sim, loaded=False))
             if args.no_load:
@@ -342,7 +391,7 @@ def main() -> int:
             if not have_serve:
                 print("  (under load: skipped, `rig serve` does not exist yet)")
                 continue
-            run, bare_loaded, counters = loaded_case(rate, args.seconds, Path(tmp))
+            run, bare_loaded, counters = loaded_case(rate, args.seconds, Path(tmp), args.slices)
             print(row("bare under load", bare_loaded))
             print(row("serve under load", run))
             rest_rate = counters.get("rest", 0) / max(counters.get("seconds", 1.0), 1e-9)
