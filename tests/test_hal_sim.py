@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -141,19 +139,48 @@ def test_open_restarts_at_rest() -> None:
     assert s.seq == 0 and s.counts == (0, 0) and s.device_time_s == 0.0
 
 
-def test_paced_mode_never_returns_a_sample_early() -> None:
+class _VirtualClock:
+    """Stands in for the ``time`` module of :mod:`rig.hal.sim`: sleeping advances it, reading it ticks 1 us."""
+
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def perf_counter(self) -> float:
+        self.now_s += 1e-6  # a spin on the clock makes progress
+        return self.now_s
+
+    def sleep(self, seconds: float) -> None:
+        self.now_s += max(0.0, seconds)
+
+
+def test_paced_mode_never_returns_a_sample_early(monkeypatch: pytest.MonkeyPatch) -> None:
+    # On a virtual clock, so the check is exact and immune to load: each read returns at or after
+    # its deadline t0 + k T (t0 = the first read), and within one spin step of it.
+    import rig.hal.sim as sim_module
+
+    clock = _VirtualClock()
+    monkeypatch.setattr(sim_module, "time", clock)
     rate = 200.0
     backend = _opened(paced=True, rate_hz=rate)
     backend.arm()
-    start = time.perf_counter()
+    before_first_s = clock.now_s
     first = backend.read()
-    for _ in range(20):
+    after_first_s = clock.now_s  # the backend anchors t0 between these two readings
+    for k in range(1, 21):
         s = backend.read()
+        assert before_first_s + k / rate - 1e-9 <= clock.now_s <= after_first_s + k / rate + 1e-5
         backend.write(Command(1.0, s.seq))
-    elapsed = time.perf_counter() - start
-    assert s.seq == first.seq + 20  # no tick skipped, whatever the timing
-    assert elapsed >= 20 / rate - 1e-3  # a lower bound only: never faster than real time
+    assert s.seq == first.seq + 20  # no tick skipped
     assert s.device_time_s == pytest.approx(first.device_time_s + 20 / rate)
+    assert backend.counters().extra["late_reads"] == 0
+    # A read more than a period late does not wait: it is counted and the clock is re-anchored.
+    clock.sleep(3.5 / rate)
+    before_s = clock.now_s
+    late = backend.read()
+    assert late.seq == s.seq + 1 and clock.now_s - before_s < 1e-4
+    assert backend.counters().extra["late_reads"] == 1
+    backend.read()
+    assert clock.now_s >= before_s + 1 / rate  # the next deadline is one period after the late read
 
 
 def test_factory_builds_both_kinds_and_rejects_bad_input() -> None:
