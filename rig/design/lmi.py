@@ -212,56 +212,42 @@ class AlqrProblem:
         u_max: float | None,
         solver: str,
     ) -> _Solved:
-        """Set the parameters and solve; returns the scaled gain, P, cost, status and wall time."""
-        with self._lock:
-            return self._solve_locked(
-                vertices_scaled, W=W, Q=Q, R=R, beta=beta, alpha=alpha, x0=x0, u_max=u_max, solver=solver
-            )
+        """Set the parameters and solve; returns the scaled gain, P, cost, status and wall time.
 
-    def _solve_locked(
-        self,
-        vertices_scaled: Sequence[tuple[Matrix, Matrix]],
-        *,
-        W: Matrix,
-        Q: Matrix,
-        R: Matrix,
-        beta: float,
-        alpha: float | None,
-        x0: Matrix | None,
-        u_max: float | None,
-        solver: str,
-    ) -> _Solved:
+        Serialised: the problem's parameters are shared by every caller of this cached problem.
+        """
         import cvxpy as cp
 
-        for (A, B), pA, pB in zip(vertices_scaled, self.A, self.B_beta, strict=True):
-            pA.value = A
-            pB.value = B / beta
-        self.W.value = 0.5 * (W + W.T)
-        self.Q.value = 0.5 * (Q + Q.T)
-        self.R_half_beta.value = _sqrtm_psd(R) / beta
-        self.inv_beta.value = 1.0 / beta
-        if self.alpha is not None:
-            self.alpha.value = float(alpha or 0.0)
-        if self.x0 is not None and self.u_max_sq is not None and x0 is not None and u_max is not None:
-            self.x0.value = x0.reshape(-1, 1)
-            self.u_max_sq.value = u_max**2
-        t0 = time.perf_counter()
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": the status is reported
-                self.problem.solve(solver=solver, **SOLVER_OPTIONS.get(solver, {}))
-        except cp.SolverError as exc:
-            raise DesignNotCertifiedError(f"the LMI solver {solver} failed: {exc}") from None
-        elapsed = time.perf_counter() - t0
-        status = str(self.problem.status)
-        if self.P.value is None or self.Y.value is None:
-            raise DesignNotCertifiedError(
-                f"the LMI (13) has no solution (solver {solver}, status {status}); "
-                "loosen u_max or alpha, or narrow the uncertain intervals"
-            )
-        P = 0.5 * (self.P.value + self.P.value.T)
-        K_scaled = np.linalg.solve(P, self.Y.value.T).T / beta
-        return _Solved(K_scaled, P, float(self.problem.value), status, elapsed)
+        with self._lock:
+            for (A, B), pA, pB in zip(vertices_scaled, self.A, self.B_beta, strict=True):
+                pA.value = A
+                pB.value = B / beta
+            self.W.value = 0.5 * (W + W.T)
+            self.Q.value = 0.5 * (Q + Q.T)
+            self.R_half_beta.value = _sqrtm_psd(R) / beta
+            self.inv_beta.value = 1.0 / beta
+            if self.alpha is not None:
+                self.alpha.value = float(alpha or 0.0)
+            if self.x0 is not None and self.u_max_sq is not None and x0 is not None and u_max is not None:
+                self.x0.value = x0.reshape(-1, 1)
+                self.u_max_sq.value = u_max**2
+            t0 = time.perf_counter()
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", UserWarning)  # "may be inaccurate": the status is reported
+                    self.problem.solve(solver=solver, **SOLVER_OPTIONS.get(solver, {}))
+            except cp.SolverError as exc:
+                raise DesignNotCertifiedError(f"the LMI solver {solver} failed: {exc}") from None
+            elapsed = time.perf_counter() - t0
+            status = str(self.problem.status)
+            if self.P.value is None or self.Y.value is None:
+                raise DesignNotCertifiedError(
+                    f"the LMI (13) has no solution (solver {solver}, status {status}); "
+                    "loosen u_max or alpha, or narrow the uncertain intervals"
+                )
+            P = 0.5 * (self.P.value + self.P.value.T)
+            K_scaled = np.linalg.solve(P, self.Y.value.T).T / beta
+            return _Solved(K_scaled, P, float(self.problem.value), status, elapsed)
 
 
 _PROBLEMS: dict[tuple[int, int, int, bool, bool], AlqrProblem] = {}
