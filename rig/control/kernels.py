@@ -228,13 +228,5 @@ def control_law(cs, cp, x_est, ref, out) -> None:
 @njit(cache=True, error_model="numpy")
 def stack_step(kind, est_state, est_par, est_mat, counts_ac, counts_pc, u_prev, cs, cp, ref, x_out, out) -> None:
     """The whole per-tick computation from counts: estimator, then control law (writes ``x_out``, ``out``)."""
-    es = (est_state[0], est_state[1], est_state[2], est_state[3], est_state[4])
-    es = estimate(kind, es, est_par, est_mat, counts_ac, counts_pc, u_prev)
-    for i in range(ES_SIZE):
-        est_state[i] = es[i]
-    for i in range(4):
-        x_out[i] = es[i]
-    t, o = law(load_cs(cs), cp, es[0], es[1], es[2], es[3], ref[0], ref[1], ref[2], ref[3])
-    store_cs(cs, t)
-    for i in range(OUT_SIZE):
-        out[i] = o[i]
+    estimator_update(kind, est_state, est_par, est_mat, counts_ac, counts_pc, u_prev, x_out)
+    control_law(cs, cp, x_out, ref, out)
