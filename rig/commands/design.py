@@ -120,23 +120,11 @@ def _run_design(args: argparse.Namespace) -> int:
     out = analysis.to_dict()
     del out["quadratic_stability"]
     out["quadratically_stable"] = design.certified and analysis.certified
+    design_fields = design.to_dict()
+    del design_fields["P"], design_fields["certificate"]  # the analysis' own P and certificate stay
     out.update(
-        K=[float(v) for v in design.K],
-        status=design.status,
-        solver=design.solver,
-        solve_time_s=design.solve_time_s,
+        design_fields,
         certified=design.certified and analysis.certified,
-        cost=design.cost,
-        eps=design.eps,
-        eps_sensitivity=design.eps_sensitivity,
-        solver_agreement=design.solver_agreement,
-        scaling=list(design.scaling),
-        form=design.form,
-        beta=design.beta,
-        u_max=design.u_max,
-        input_bound_v=design.input_bound_v,
-        alpha=design.alpha,
-        x0=list(design.x0),
         uncertainty=config.to_dict()["uncertainty"],
         claimed_margins_14_15={k: (None if v == float("inf") else v) for k, v in claimed.items()},
     )
