@@ -39,6 +39,16 @@ def only_file(d: Path) -> Path:
     return files[0]
 
 
+def wait_for_rows(proc: subprocess.Popen[str] | subprocess.Popen[bytes], runs_dir: Path) -> None:
+    """Until the run's file in ``runs_dir`` holds its first flushed rows (or ``proc`` ends; at most 120 s)."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        files = list(runs_dir.glob("*.h5"))
+        if files and files[0].stat().st_size > 100_000:
+            return
+        time.sleep(0.1)
+
+
 def test_a_short_step_completes_with_the_simulate_json_plus_status(tmp_path: Path) -> None:
     out = run_rig("run", "--backend", "sim", "--duration", "1.5", "--json", "--out", str(tmp_path), *LENIENT)
     assert out.returncode == 0, out.stderr
@@ -66,12 +76,7 @@ def test_sigkill_mid_run_leaves_a_readable_file_listed_as_interrupted(tmp_path: 
     )
     try:
         # wait until the loop runs (the first rows are in the file), then ~5 s of control
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None:
-            files = list(tmp_path.glob("*.h5"))
-            if files and files[0].stat().st_size > 100_000:
-                break
-            time.sleep(0.1)
+        wait_for_rows(proc, tmp_path)
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
         # ~5 s of control: this VM misses about 10 % of 1 kHz periods (the paced simulator does not skip
         # time, so a missed period is control time not run), so give it 6 s of wall time.
@@ -152,12 +157,7 @@ def test_a_signal_stops_the_run_and_still_writes_json_and_file(tmp_path: Path, s
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        files = list(tmp_path.glob("*.h5"))
-        if files and files[0].stat().st_size > 100_000:
-            break
-        time.sleep(0.1)
+    wait_for_rows(proc, tmp_path)
     proc.send_signal(signum)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1, stderr
