@@ -39,6 +39,22 @@ def _four_finite(values: list[float], field_name: str) -> list[float]:
     return [float(v) for v in values]
 
 
+def _name_or_four(
+    value: str | list[float], names: tuple[str, ...], field_name: str, numbers_text: str
+) -> str | list[float]:
+    """``value`` as one of ``names``, or as four finite numbers (a list, or text "a,b,c,d")."""
+    if isinstance(value, list):
+        return _four_finite(value, field_name)
+    text = value.strip()
+    if text in names:
+        return text
+    try:
+        numbers = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{field_name} must be one of {', '.join(names)} or {numbers_text}, got {value!r}") from None
+    return _four_finite(numbers, field_name)
+
+
 class SequenceStep(BaseModel):
     """One step of a sequence maneuver."""
 
@@ -100,33 +116,12 @@ class ManeuverRequest(BaseModel):
     @field_validator("gain")
     @classmethod
     def _check_gain(cls, value: str | list[float]) -> str | list[float]:
-        if isinstance(value, list):
-            return _four_finite(value, "gain")
-        text = value.strip()
-        if text in GAIN_NAMES:
-            return text
-        parts = text.split(",")
-        try:
-            numbers = [float(p) for p in parts]
-        except ValueError:
-            raise ValueError(
-                f"gain must be one of {', '.join(GAIN_NAMES)} or four numbers K1,K2,K3,K4, got {value!r}"
-            ) from None
-        return _four_finite(numbers, "gain")
+        return _name_or_four(value, GAIN_NAMES, "gain", "four numbers K1,K2,K3,K4")
 
     @field_validator("xi")
     @classmethod
     def _check_xi(cls, value: str | list[float]) -> str | list[float]:
-        if isinstance(value, list):
-            return _four_finite(value, "xi")
-        text = value.strip()
-        if text in XI_NAMES:
-            return text
-        try:
-            numbers = [float(p) for p in text.split(",")]
-        except ValueError:
-            raise ValueError(f"xi must be one of {', '.join(XI_NAMES)} or four numbers, got {value!r}") from None
-        return _four_finite(numbers, "xi")
+        return _name_or_four(value, XI_NAMES, "xi", "four numbers")
 
     @model_validator(mode="after")
     def _check_sequence_duration(self) -> ManeuverRequest:
