@@ -101,8 +101,6 @@ def bare_loop_in_process(rate_hz: float, seconds: float) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 def sim_run(rate_hz: float, seconds: float, runs_dir: Path) -> dict[str, Any]:
     """A full host-paced run on the simulated rig in this process; figures read back from its file."""
-    import h5py
-
     from rig.control.stack import ControllerSpec
     from rig.hal.factory import make_backend
     from rig.params import Config
@@ -124,20 +122,7 @@ def sim_run(rate_hz: float, seconds: float, runs_dir: Path) -> dict[str, Any]:
     finally:
         backend.close()
     assert outcome is not None
-    with h5py.File(outcome.path, "r") as h5:
-        lateness, compute = h5["lateness"][()], h5["compute_time"][()]
-    return {
-        "lateness": lateness,
-        "compute": compute,
-        "ticks": outcome.loop["ticks"],
-        "missed": outcome.loop["missed_periods"],
-        "status": outcome.status,
-        "fault_reason": outcome.fault_reason,
-        "realtime": outcome.loop.get("realtime"),
-        "writer_cpu_s": outcome.writer["writer_cpu_s"],
-        "file_bytes": outcome.writer["file_bytes"],
-        "duration_s": seconds,
-    }
+    return _read_run(outcome.path, seconds)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,7 +259,7 @@ def loaded_case(
 
 
 def _read_run(path: Path, seconds: float) -> dict[str, Any]:
-    """A served run's figures, read back from its file."""
+    """A run's figures (in-process or served), read back from its file."""
     import h5py
 
     with h5py.File(path, "r") as h5:
